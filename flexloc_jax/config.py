@@ -1,0 +1,102 @@
+"""Shared config builder: every file in configs/ calls `get_config(conditioning, arg)`.
+
+The `arg` after the colon in `--config=configs/cln.py:SIZE` picks the size:
+  tiny   tests, seconds: small images, depth-1 transformers, narrow ResNet.
+  cpu    (default) the synthetic benchmark on a 2-core machine, minutes.
+  paper  exactly the reference architecture (ARCHITECTURE_REFERENCE.md) at full input size.
+
+Every field carries a comment; nothing below is a hidden constant elsewhere in the code.
+"""
+from __future__ import annotations
+
+import ml_collections
+
+SIZES = ("tiny", "cpu", "paper")
+CONDITIONINGS = ("none", "condconv", "cln", "condconv+cln", "pose_token", "cross_attention", "late")
+
+
+def parse_arg(arg: str | None) -> str:
+  """Returns the size named by the config-file argument (default `cpu`)."""
+  size = (arg or "cpu").strip() or "cpu"
+  if size not in SIZES:
+    raise ValueError(f"config argument: unknown size {size!r}; expected one of {', '.join(SIZES)}")
+  return size
+
+
+def get_config(conditioning: str, arg: str | None = None) -> ml_collections.ConfigDict:
+  """Builds the full config for one conditioning variant at the size named by `arg`."""
+  if conditioning not in CONDITIONINGS:
+    raise ValueError(f"conditioning {conditioning!r}: expected one of {CONDITIONINGS}")
+  size = parse_arg(arg)
+  c = ml_collections.ConfigDict()
+  c.size = size                      # tiny | cpu | paper; set by the config argument.
+  c.seed = 0                         # Model init, dropout and modality-dropout rng seed.
+
+  # ---------------------------------------------------------------- data
+  d = c.data = ml_collections.ConfigDict()
+  d.root = f"data/synthetic-{size}"  # Directory with train/ val/ test/ GDTM splits (real or synthetic).
+  d.simulate_if_missing = True       # If `root` is absent, simulate the synthetic dataset of `size` first.
+  d.sim_preset = size                # Simulator preset used when simulating (tiny | cpu | paper).
+  d.sim_seed = 0                     # Simulator seed used when simulating.
+  d.cache_dir = ""                   # Preprocessed cache location; "" means `<root>/.cache`.
+  d.num_nodes = 3                    # Sensor nodes per view (GDTM node_1..node_3).
+  d.modalities = ("camera", "depth", "audio", "radar")  # Order of the M axis everywhere (reference order).
+  d.camera_hw = {"tiny": (32, 56), "cpu": (64, 112), "paper": (270, 480)}[size]  # Camera input (H, W).
+  d.depth_hw = {"tiny": (24, 32), "cpu": (48, 64), "paper": (120, 160)}[size]    # Depth input (H, W).
+  d.radar_hw = (256, 16)             # Range-Doppler map (range bins, Doppler bins).
+  d.audio_channels = 4               # Raw microphones (respeaker columns 1..4).
+  d.audio_len = 1056                 # Samples per 66 ms frame at 16 kHz (shorter chunks right-padded).
+  d.radar_mean = 4353.0              # Radar scaling: (x - mean) / std, GDTM's own loader constants.
+  d.radar_std = 705.0
+
+  # ---------------------------------------------------------------- model
+  m = c.model = ml_collections.ConfigDict()
+  m.conditioning = conditioning      # none | condconv | cln | condconv+cln | pose_token | cross_attention | late
+  paper = size == "paper"
+  # ResNet-18 for camera and depth (two separate copies).
+  m.resnet_width = {"tiny": 8, "cpu": 16, "paper": 64}[size]  # Stem width; stages are 1x, 2x, 4x, 8x.
+  m.resnet_frozen_stages = 2 if paper else 0  # Frozen: stem + layer1..layerK (reference freezes K=2).
+  m.resnet_features = 8 * m.resnet_width      # Output feature width (512 at paper size).
+  # Transformer backbones (radar ViT, audio encoder).
+  m.vit_dim = {"tiny": 16, "cpu": 64, "paper": 128}[size]     # Token width.
+  m.vit_depth = {"tiny": 1, "cpu": 2, "paper": 6}[size]       # Blocks.
+  m.vit_heads = {"tiny": 2, "cpu": 4, "paper": 8}[size]       # Attention heads.
+  m.vit_dim_head = {"tiny": 8, "cpu": 16, "paper": 16}[size]  # Width per head (inner = heads * dim_head).
+  m.vit_mlp = 3 * m.vit_dim                                    # Feed-forward hidden width (reference 3x).
+  m.dropout = 0.2 if paper else 0.1   # Attention / FF dropout in every transformer.
+  m.emb_dropout = 0.2 if paper else 0.1  # Dropout after the patch + position embedding.
+  m.radar_patch = (16, 4)            # ViT patch (range, Doppler): 256x16 -> 16x4 = 64 patches.
+  m.audio_window = 88                # Audio window length in samples.
+  m.audio_hop = 44                   # Audio hop: (1056 - 88) / 44 + 1 = 23 windows.
+  m.audio_pos_len = 65 if paper else 24  # Positional table rows (reference keeps 65, uses 24).
+  # Adapters and fusion.
+  m.adapter_hidden = {"tiny": 32, "cpu": 128, "paper": 512}[size]  # Adapter hidden width.
+  m.token_dim = {"tiny": 32, "cpu": 64, "paper": 256}[size]        # Fusion token width D.
+  m.fusion_depth = {"tiny": 1, "cpu": 2, "paper": 3}[size]         # Fusion transformer blocks.
+  m.fusion_heads = {"tiny": 2, "cpu": 4, "paper": 8}[size]
+  m.fusion_dim_head = 16 if size != "tiny" else 8
+  m.fusion_mlp = 3 * m.token_dim
+  # Conditioning networks.
+  m.num_kernels = 6                  # CondConv: K kernels -> K tokens per (modality, node).
+  m.kernel_size = 5                  # CondConv: S taps, 'same' padding.
+  m.hyper_hidden = (64, 128)         # CondConv hypernetwork trunk widths (7 -> 64 -> 128).
+  m.pose_expand_hidden = 16          # CLN PoseExpand hidden width (7 -> 16 -> 16 -> 2L).
+  # Head.
+  m.head_hidden = m.token_dim        # Gaussian head hidden width (two distinct layers).
+  m.mean_scale_cm = 200.0            # Mean = (sigmoid - 0.5) * 2 * scale: predictions span +-200 cm.
+  # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.
+  m.late_mean_scale_cm = (400.0, 150.0, 400.0)  # Local-frame (x, y, z) mean range in cm.
+
+  # ---------------------------------------------------------------- train
+  t = c.train = ml_collections.ConfigDict()
+  t.num_steps = {"tiny": 20, "cpu": 3000, "paper": 100_000}[size]  # Total training steps.
+  t.batch_size = {"tiny": 4, "cpu": 32, "paper": 64}[size]         # Global batch size.
+  t.learning_rate = 5e-5 if "cln" in conditioning and "condconv" not in conditioning else 5e-4  # Reference: CondConv 5e-4, CLN 5e-5.
+  t.mse_weight = 0.05                # Loss = Gaussian NLL + mse_weight * MSE.
+  t.modality_keep_prob = 0.5         # Modality dropout: each modality kept with this probability.
+  t.per_sample_dropout = False       # Draw the modality dropout per sample instead of per batch.
+  t.grad_clip_norm = 0.0             # Global-norm gradient clipping; 0 disables (reference: none).
+  t.log_every = {"tiny": 5, "cpu": 50, "paper": 100}[size]     # Steps between progress lines.
+  t.eval_every = {"tiny": 10, "cpu": 500, "paper": 2000}[size]  # Steps between validations/checkpoints.
+  t.keep_checkpoints = 2             # Latest checkpoints kept (the best is kept in addition).
+  return c

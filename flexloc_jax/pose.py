@@ -1,0 +1,85 @@
+"""Node pose: rotation matrix -> quaternion, the 7-value pose vector, and global <-> local transforms.
+
+Conventions (GDTM_FORMAT.md section 3): a node's stored `rotation` R is global->local, so a global point p
+is seen by the node at `p_local = R (p - T)`, with T the node position. The pose vector is
+`pose7 = [qx, qy, qz, qw, px, py, pz]`: the scalar-last quaternion of R itself, with the sign that scipy's
+`Rotation.from_matrix(R).as_quat()` gives (the reference feeds exactly that to its networks), and the
+position in metres.
+
+All functions work on jnp arrays (and so inside `jit`) and broadcast over leading axes (..., 3, 3).
+`check_rotation` is a host-side guard for concrete inputs; it raises on a matrix that is not a rotation.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ORTHONORMAL_TOL = 1e-3
+
+
+class PoseError(ValueError):
+  """A rotation matrix that is not orthonormal, or a pose of the wrong shape."""
+
+
+def check_rotation(rotation, *, tol: float = ORTHONORMAL_TOL, name: str = "rotation") -> None:
+  """Raises `PoseError` unless every (..., 3, 3) matrix is a proper rotation within `tol`.
+
+  Checks finiteness, `R R^T = I` (max abs deviation) and `det R = +1`. Only for concrete arrays.
+  """
+  r = np.asarray(rotation, dtype=np.float64)
+  if r.shape[-2:] != (3, 3):
+    raise PoseError(f"{name}: expected shape (..., 3, 3), got {r.shape}")
+  if not np.all(np.isfinite(r)):
+    raise PoseError(f"{name}: contains NaN or inf")
+  dev = np.abs(r @ np.swapaxes(r, -1, -2) - np.eye(3)).max(initial=0.0)
+  if dev > tol:
+    raise PoseError(f"{name}: not orthonormal (max |R R^T - I| = {dev:.3g} > {tol:g})")
+  det = np.linalg.det(r)
+  if np.any(np.abs(det - 1.0) > tol):
+    raise PoseError(f"{name}: determinant {det.min():.3g} is not +1 (a reflection, not a rotation)")
+
+
+def matrix_to_quat(rotation: jax.Array) -> jax.Array:
+  """Scalar-last unit quaternion (..., 4) of rotation matrices (..., 3, 3), signed as scipy does.
+
+  This is the branch rule of scipy's `Rotation.from_matrix` (Markley's method): choose the largest of
+  (R00, R11, R22, trace) and build the quaternion from the column that is best conditioned for it, then
+  normalise. scipy does not canonicalise the sign (w may be negative), and neither do we.
+  """
+  r = jnp.asarray(rotation)
+  r00, r11, r22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
+  trace = r00 + r11 + r22
+  decision = jnp.stack([r00, r11, r22, trace], axis=-1)
+  choice = jnp.argmax(decision, axis=-1)  # First maximum on ties, like numpy.
+
+  def at(i, j):
+    return r[..., i, j]
+
+  # Candidate quaternions, one per branch; each is (..., 4) in (x, y, z, w) order.
+  q0 = jnp.stack([1 - trace + 2 * r00, at(1, 0) + at(0, 1), at(2, 0) + at(0, 2), at(2, 1) - at(1, 2)], -1)
+  q1 = jnp.stack([at(0, 1) + at(1, 0), 1 - trace + 2 * r11, at(2, 1) + at(1, 2), at(0, 2) - at(2, 0)], -1)
+  q2 = jnp.stack([at(0, 2) + at(2, 0), at(1, 2) + at(2, 1), 1 - trace + 2 * r22, at(1, 0) - at(0, 1)], -1)
+  q3 = jnp.stack([at(2, 1) - at(1, 2), at(0, 2) - at(2, 0), at(1, 0) - at(0, 1), 1 + trace], -1)
+  candidates = jnp.stack([q0, q1, q2, q3], axis=-2)  # (..., 4 branches, 4)
+  q = jnp.take_along_axis(candidates, choice[..., None, None], axis=-2)[..., 0, :]
+  return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def pose7(rotation: jax.Array, position_m: jax.Array) -> jax.Array:
+  """The 7-value pose `[qx, qy, qz, qw, px, py, pz]` from R (..., 3, 3) and the position in metres (..., 3)."""
+  position_m = jnp.asarray(position_m)
+  if position_m.shape[-1:] != (3,):
+    raise PoseError(f"position: expected shape (..., 3), got {position_m.shape}")
+  q = matrix_to_quat(rotation)
+  return jnp.concatenate([q, position_m.astype(q.dtype)], axis=-1)
+
+
+def global_to_local(points: jax.Array, rotation: jax.Array, position: jax.Array) -> jax.Array:
+  """`p_local = R (p - T)` for points (..., 3), R (..., 3, 3) global->local, T (..., 3) in the points' unit."""
+  return jnp.einsum("...ij,...j->...i", rotation, points - position)
+
+
+def local_to_global(points: jax.Array, rotation: jax.Array, position: jax.Array) -> jax.Array:
+  """Inverse of `global_to_local`: `p = R^T p_local + T`."""
+  return jnp.einsum("...ji,...j->...i", rotation, points) + position
