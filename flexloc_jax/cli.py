@@ -1,0 +1,57 @@
+"""Shared entry-point wrapper for bin/*: absl app, required flags, one-line errors for user mistakes.
+
+A user's mistake (bad config value, missing or corrupt file, bad shape) raises ValueError / OSError
+somewhere below; the binaries print `error: <message>` on one line and exit 1 instead of a traceback.
+Set FLEXLOC_DEBUG=1 to see the traceback.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+from absl import app, flags
+
+USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError, OSError)
+
+
+def _guard(main):
+  def wrapped(argv):
+    try:
+      return main(argv)
+    except USER_ERRORS as e:
+      if os.environ.get("FLEXLOC_DEBUG"):
+        raise
+      msg = " ".join(str(e).split()) or type(e).__name__
+      print(f"error: {msg}", file=sys.stderr)
+      sys.exit(1)
+  return wrapped
+
+
+def _parse_flags(argv):
+  """absl's parser, but a bad flag or config override (unknown key, wrong type) is one line, exit 2."""
+  try:
+    return flags.FLAGS(argv)
+  except Exception as e:  # config_flags raises KeyError/AttributeError/TypeError for bad overrides.
+    if os.environ.get("FLEXLOC_DEBUG"):
+      raise
+    inner = e
+    while isinstance(inner, (KeyError, AttributeError)) and inner.args:  # unwrap KeyError's repr quoting
+      inner = inner.args[0]
+    text = str(inner)
+    if "Traceback" in text:  # config_flags embeds the config file's traceback: keep its last line.
+      text = text.split("Traceback")[0] + text.strip().splitlines()[-1]
+    msg = " ".join(text.split()).strip("\"'") or type(e).__name__
+    if isinstance(e, (KeyError, AttributeError)):
+      msg = f"unknown config key {msg.replace(chr(39), '')} (config files lock their keys; see bin/summary or the config file)"
+    print(f"error: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
+def run(main, required=()):
+  """absl `app.run(main)` with `required` flags marked and user errors reported on one line."""
+  for name in required:
+    flags.mark_flag_as_required(name)
+  # jax logs an INFO line for every accelerator plugin it does not find; not news for a CPU user.
+  logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
+  app.run(_guard(main), flags_parser=_parse_flags)

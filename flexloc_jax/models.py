@@ -1,0 +1,231 @@
+"""The FlexLoc early-fusion model, assembled from a config.
+
+  >>> model = build_model(config)                               # config from configs/*.py
+  >>> variables = init_variables(model, jax.random.key(0), config)
+  >>> mean, cov = model.apply(variables, inputs, pose7, modality_mask, train=False)
+
+Inputs (B samples, N nodes, M modalities in `data.modalities` order; see flexloc_jax/data/__init__.py):
+  inputs         dict: camera uint8/float (B, N, Hc, Wc, 3), depth (B, N, Hd, Wd), audio (B, N, 4, 1056),
+                 radar (B, N, 256, 16)
+  pose7          (B, N, 7)  [qx, qy, qz, qw, px, py, pz]
+  modality_mask  (B, N, M)  True where the (node, modality) input is present and kept
+Outputs: mean (B, 2) in cm (x, z), covariance (B, 2, 2) in cm^2.
+
+Token layout is static: every (modality, node) always owns its slots (K per slot under CondConv, else 1);
+missing or dropped ones are masked in the fusion attention and in the pooling, and their input values are
+replaced by zeros before any layer (so NaNs in a missing sensor cannot leak), and excluded from BatchNorm
+statistics. This equals the reference's variable-length token list (ARCHITECTURE_REFERENCE.md 10.8).
+
+Shape letters: B samples, N nodes, M modalities, K tokens per slot, D token width.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from flexloc_jax.nn.backbones import AudioEncoder, RadarViT, ResNet18, TransformerSpec, resnet_frozen_prefixes
+from flexloc_jax.nn.conditional import CondConvHyperNet, PoseExpand, cond_conv1d
+from flexloc_jax.nn.heads import Adapter, GaussianHead
+from flexloc_jax.nn.layers import Linear, layer_norm
+from flexloc_jax.nn.transformer import Attention, TransformerEncoder
+
+CONDITIONINGS = ("none", "condconv", "cln", "condconv+cln", "pose_token", "cross_attention")
+IMAGE_MODALITIES = ("camera", "depth")
+COND_PREFIX = "cond_"  # Every pose network's module name starts with this (counted as conditioning params).
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+  """Everything the model needs from the config, hashable (a Flax module attribute)."""
+  conditioning: str = "condconv"
+  modalities: Sequence[str] = ("camera", "depth", "audio", "radar")
+  resnet_width: int = 64
+  resnet_frozen_stages: int = 2
+  vit: TransformerSpec = TransformerSpec()
+  audio_pos_len: int = 65
+  radar_patch: Sequence[int] = (16, 4)
+  audio_window: int = 88
+  audio_hop: int = 44
+  adapter_hidden: int = 512
+  token_dim: int = 256
+  fusion: TransformerSpec = TransformerSpec(dim=256, depth=3, heads=8, dim_head=16, mlp_dim=768)
+  num_kernels: int = 6
+  kernel_size: int = 5
+  hyper_hidden: Sequence[int] = (64, 128)
+  pose_expand_hidden: int = 16
+  head_hidden: int = 256
+  mean_scale_cm: float = 200.0
+
+  @property
+  def condconv(self) -> bool:
+    return "condconv" in self.conditioning
+
+  @property
+  def cln(self) -> bool:
+    return "cln" in self.conditioning
+
+  @property
+  def tokens_per_slot(self) -> int:
+    return self.num_kernels if self.condconv else 1
+
+  @classmethod
+  def from_config(cls, config) -> "ModelSpec":
+    m = config.model
+    if m.conditioning not in CONDITIONINGS:
+      raise ValueError(f"config.model.conditioning: {m.conditioning!r} is not an early-fusion conditioning; "
+                       f"expected one of {CONDITIONINGS}")
+    unknown = set(config.data.modalities) - {"camera", "depth", "audio", "radar"}
+    if unknown:
+      raise ValueError(f"config.data.modalities: unknown {sorted(unknown)}; expected camera/depth/audio/radar")
+    vit = TransformerSpec(m.vit_dim, m.vit_depth, m.vit_heads, m.vit_dim_head, m.vit_mlp, m.dropout,
+                          m.emb_dropout, pos_len=0)
+    fusion = TransformerSpec(m.token_dim, m.fusion_depth, m.fusion_heads, m.fusion_dim_head, m.fusion_mlp,
+                             m.dropout, 0.0, pos_len=0)
+    return cls(conditioning=m.conditioning, modalities=tuple(config.data.modalities),
+               resnet_width=m.resnet_width, resnet_frozen_stages=m.resnet_frozen_stages, vit=vit,
+               audio_pos_len=m.audio_pos_len, radar_patch=tuple(m.radar_patch), audio_window=m.audio_window,
+               audio_hop=m.audio_hop, adapter_hidden=m.adapter_hidden, token_dim=m.token_dim, fusion=fusion,
+               num_kernels=m.num_kernels, kernel_size=m.kernel_size, hyper_hidden=tuple(m.hyper_hidden),
+               pose_expand_hidden=m.pose_expand_hidden, head_hidden=m.head_hidden,
+               mean_scale_cm=m.mean_scale_cm)
+
+
+def prepare_input(modality: str, x: jax.Array) -> jax.Array:
+  """Host batch arrays -> backbone inputs: images to float [0, 1] (uint8 / 255), depth to 3 channels."""
+  if modality in IMAGE_MODALITIES:
+    x = x.astype(jnp.float32) / 255.0 if x.dtype == jnp.uint8 else x.astype(jnp.float32)
+    if modality == "depth":
+      x = jnp.repeat(x[..., None], 3, axis=-1)  # reference: unsqueeze + repeat to 3 channels
+    return x
+  return x.astype(jnp.float32)
+
+
+class FlexLoc(nn.Module):
+  """Early fusion of all (modality, node) inputs with optional pose conditioning (see module docstring)."""
+  spec: ModelSpec
+
+  def _backbone(self, modality: str):
+    s = self.spec
+    if modality in IMAGE_MODALITIES:
+      return ResNet18(s.resnet_width, name=f"{modality}_backbone")
+    if modality == "radar":
+      return RadarViT(dataclasses.replace(s.vit, pos_len=65), s.radar_patch, name="radar_backbone")
+    return AudioEncoder(dataclasses.replace(s.vit, pos_len=s.audio_pos_len), s.audio_window, s.audio_hop,
+                        name="audio_backbone")
+
+  @nn.compact
+  def __call__(self, inputs, pose7, modality_mask, *, train: bool = False):
+    s = self.spec
+    b, n = pose7.shape[:2]
+    if modality_mask.shape != (b, n, len(s.modalities)):
+      raise ValueError(f"modality_mask: expected {(b, n, len(s.modalities))}, got {modality_mask.shape}")
+    pose = pose7.reshape(b * n, 7).astype(jnp.float32)                 # (B*N, 7) nodes folded into batch
+    k = s.tokens_per_slot
+    tokens, token_mask = [], []
+    for mi, modality in enumerate(s.modalities):
+      avail = modality_mask[:, :, mi].reshape(b * n)                    # (B*N,)
+      x = inputs[modality]
+      x = x.reshape((b * n,) + x.shape[2:])
+      # Masked inputs become zeros before any layer: their values (even NaN) cannot reach the output.
+      x = jnp.where(avail.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros((), x.dtype))
+      x = prepare_input(modality, x)
+      kw = {}
+      if s.cln:
+        num = ResNet18.NUM_CLN_LAYERS if modality in IMAGE_MODALITIES else \
+            TransformerEncoder.num_cln_layers(s.vit.depth)
+        kw["cln"] = PoseExpand(num, s.pose_expand_hidden, name=f"{COND_PREFIX}expand_{modality}")(pose)
+      if modality not in IMAGE_MODALITIES and s.conditioning in ("pose_token", "cross_attention"):
+        emb = Linear(s.vit.dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)  # (B*N, dim)
+        kw["pose_token" if s.conditioning == "pose_token" else "pose_context"] = \
+            emb if s.conditioning == "pose_token" else emb[:, None]
+      if modality in IMAGE_MODALITIES:
+        feat = self._backbone(modality)(x, train=train, sample_weight=avail, **kw)
+      else:
+        feat = self._backbone(modality)(x, train=train, **kw)
+      tok = Adapter(s.adapter_hidden, s.token_dim, name=f"{modality}_adapter")(feat)  # (B*N, D)
+      if modality in IMAGE_MODALITIES and s.conditioning in ("pose_token", "cross_attention"):
+        # ResNet backbones have no tokens to extend, so their pose enters at the adapter token instead:
+        # one cross-attention to the pose embedding (cross_attention) or an extra fusion token (pose_token).
+        emb = Linear(s.token_dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)[:, None]  # (B*N, 1, D)
+        if s.conditioning == "cross_attention":
+          tok = tok + Attention(s.fusion.heads, s.fusion.dim_head, s.fusion.dropout,
+                                name=f"{COND_PREFIX}xattn_{modality}")(
+                                    layer_norm(tok[:, None]), train=train, context=emb)[:, 0]
+          tok = tok[:, None]
+        else:
+          tok = jnp.concatenate([tok[:, None], emb], axis=1)           # (B*N, 2, D)
+      elif s.condconv:
+        kernels, biases = CondConvHyperNet(s.num_kernels, s.kernel_size, s.hyper_hidden,
+                                           name=f"{COND_PREFIX}hyper_{modality}")(pose)
+        tok = cond_conv1d(tok, kernels, biases)                         # (B*N, K, D)
+      else:
+        tok = tok[:, None]                                              # (B*N, 1, D)
+      kt = tok.shape[1]
+      tokens.append(tok.reshape(b, n * kt, s.token_dim))                # node-major, then kernel
+      token_mask.append(jnp.repeat(modality_mask[:, :, mi], kt, axis=1))  # (B, N*kt)
+    tokens = jnp.concatenate(tokens, axis=1)                            # (B, T, D), modality-major
+    token_mask = jnp.concatenate(token_mask, axis=1)                    # (B, T)
+    f = s.fusion
+    fused = TransformerEncoder(f.depth, f.heads, f.dim_head, f.mlp_dim, f.dropout, affine_norm=True,
+                               name="fusion")(tokens, train=train, key_mask=token_mask)
+    w = token_mask.astype(fused.dtype)[..., None]
+    pooled = jnp.sum(fused * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)  # masked mean (B, D)
+    return GaussianHead(s.head_hidden, s.mean_scale_cm, name="head")(pooled)
+
+
+def build_model(config) -> FlexLoc:
+  """The FlexLoc model for `config` (an ml_collections ConfigDict from configs/*.py)."""
+  return FlexLoc(ModelSpec.from_config(config))
+
+
+def dummy_inputs(config, batch_size: int = 1, dtype=jnp.float32):
+  """Zero inputs of the configured shapes: (inputs dict, pose7, modality_mask), all modalities present."""
+  d = config.data
+  n = d.num_nodes
+  shapes = {"camera": (*d.camera_hw, 3), "depth": tuple(d.depth_hw), "audio": (d.audio_channels, d.audio_len),
+            "radar": tuple(d.radar_hw)}
+  inputs = {m: jnp.zeros((batch_size, n) + shapes[m], dtype) for m in d.modalities}
+  pose = jnp.tile(jnp.array([0, 0, 0, 1, 0, 0, 0], dtype), (batch_size, n, 1))
+  mask = jnp.ones((batch_size, n, len(d.modalities)), bool)
+  return inputs, pose, mask
+
+
+def init_variables(model: FlexLoc, rng: jax.Array, config, batch_size: int = 2):
+  """Initialises {'params', 'batch_stats'} from dummy inputs of the configured shapes."""
+  inputs, pose, mask = dummy_inputs(config, batch_size)
+  return model.init({"params": rng, "dropout": rng}, inputs, pose, mask, train=False)
+
+
+def _path_names(path) -> list[str]:
+  return [str(getattr(p, "key", p)) for p in path]
+
+
+def frozen_mask(params, spec: ModelSpec):
+  """Pytree of bools, True for parameters that train (the ResNets' frozen stem/stages are False)."""
+  prefixes = resnet_frozen_prefixes(spec.resnet_frozen_stages)
+
+  def trainable(path, _):
+    names = _path_names(path)
+    if len(names) >= 2 and names[0] in ("camera_backbone", "depth_backbone"):
+      return not any(names[1].startswith(p) for p in prefixes)
+    return True
+
+  return jax.tree_util.tree_map_with_path(trainable, params)
+
+
+def count_params(params, predicate=None) -> int:
+  """Number of parameters, optionally only those whose path satisfies `predicate(names)`."""
+  total = 0
+  for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+    if predicate is None or predicate(_path_names(path)):
+      total += int(leaf.size)
+  return total
+
+
+def is_conditioning(names) -> bool:
+  """True for parameters of the pose networks (any module named `cond_*`)."""
+  return any(n.startswith(COND_PREFIX) for n in names)

@@ -1,0 +1,170 @@
+"""Per-modality backbones: ResNet-18 (camera, depth), a ViT over the range-Doppler map, and the audio encoder.
+
+Every backbone maps one (sample, node) input to one feature vector; the model folds nodes into the batch.
+  ResNet18     (B, H, W, 3) float      -> (B, 8 * width)      torchvision resnet18 without fc
+  RadarViT     (B, 256, 16) float      -> (B, dim)            16x4 patches -> 64 tokens + cls
+  AudioEncoder (B, 4, 1056) float      -> (B, dim)            23 windows of 88 samples, hop 44 + cls
+`cln` arguments carry the per-sample (dgamma, dbeta) pairs of every conditioned norm, (B, L, 2).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from flexloc_jax.nn.conditional import cond_norm
+from flexloc_jax.nn.layers import BatchNorm, Linear, layer_norm
+from flexloc_jax.nn.transformer import TransformerEncoder
+
+# torchvision's conv init: kaiming_normal_(mode='fan_out', nonlinearity='relu').
+_conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+
+def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:
+  pad = (kernel - 1) // 2  # torch pads symmetrically; Flax 'SAME' would pad asymmetrically for stride 2.
+  return nn.Conv(features, (kernel, kernel), (stride, stride), padding=((pad, pad), (pad, pad)),
+                 use_bias=False, kernel_init=_conv_init, name=name)
+
+
+class BasicBlock(nn.Module):
+  """ResNet basic block; bn1/bn2 are BatchNorm, or CLN when `cln_pairs` (two (B, 2) arrays) is given."""
+  features: int
+  stride: int = 1
+
+  @nn.compact
+  def __call__(self, x, *, train: bool, cln_pairs=None, sample_weight=None):
+    def norm(y, i):
+      if cln_pairs is not None:
+        return cond_norm(y, cln_pairs[i], num_axes=3)  # per sample over (H, W, C), scalar affine
+      return BatchNorm(name=f"bn{i + 1}")(y, train, sample_weight)
+
+    y = nn.relu(norm(_conv(self.features, 3, self.stride, "conv1")(x), 0))
+    y = norm(_conv(self.features, 3, 1, "conv2")(y), 1)
+    if self.stride != 1 or x.shape[-1] != self.features:
+      x = _conv(self.features, 1, self.stride, "downsample_conv")(x)
+      x = BatchNorm(name="downsample_bn")(x, train, sample_weight)  # kept as BatchNorm under CLN, as the reference
+    return nn.relu(x + y)
+
+
+class ResNet18(nn.Module):
+  """torchvision ResNet-18 trunk (fc removed, ends at global average pooling), with a width multiplier.
+
+  `width` is the stem width (64 in torchvision); the stages are width x (1, 2, 4, 8). With `cln` (B, 16, 2)
+  every block's bn1/bn2 is a conditional norm (FlexLoc-light); the stem BN and the downsample BNs stay
+  BatchNorm. `sample_weight` (B,) keeps masked rows out of the BatchNorm statistics.
+  """
+  width: int = 64
+  stage_sizes: Sequence[int] = (2, 2, 2, 2)
+
+  NUM_CLN_LAYERS = 16  # 8 blocks x (bn1, bn2)
+
+  @nn.compact
+  def __call__(self, x, *, train: bool, cln: Optional[jax.Array] = None, sample_weight=None):
+    x = _conv(self.width, 7, 2, "conv1")(x)                          # (B, H/2, W/2, w)
+    x = nn.relu(BatchNorm(name="bn1")(x, train, sample_weight))
+    x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))     # (B, H/4, W/4, w)
+    layer = 0
+    for stage, blocks in enumerate(self.stage_sizes):
+      for j in range(blocks):
+        pairs = None if cln is None else (cln[:, layer], cln[:, layer + 1])
+        layer += 2
+        x = BasicBlock(self.width * 2 ** stage, 2 if (j == 0 and stage > 0) else 1,
+                       name=f"layer{stage + 1}_{j}")(x, train=train, cln_pairs=pairs,
+                                                     sample_weight=sample_weight)
+    return jnp.mean(x, axis=(1, 2))                                  # (B, 8w)
+
+
+def resnet_frozen_prefixes(frozen_stages: int) -> tuple[str, ...]:
+  """Parameter-name prefixes that are frozen when the stem and layer1..layer`frozen_stages` are frozen."""
+  if frozen_stages <= 0:
+    return ()
+  return ("conv1", "bn1") + tuple(f"layer{s}_" for s in range(1, frozen_stages + 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class TransformerSpec:
+  """Sizes of a transformer backbone (hashable, so it can be a Flax module attribute)."""
+  dim: int = 128         # Token width.
+  depth: int = 6         # Blocks.
+  heads: int = 8
+  dim_head: int = 16     # Inner attention width = heads * dim_head.
+  mlp_dim: int = 384
+  dropout: float = 0.2
+  emb_dropout: float = 0.2
+  pos_len: int = 65      # Positional table rows (>= tokens + 1).
+
+
+class TokenBackbone(nn.Module):
+  """Shared tail of the transformer backbones: embed tokens, prepend cls, add positions, encode, take cls.
+
+  Embedding = non-affine LN, Linear(-> dim), non-affine LN (reference `ViT`/`LIMUBertEnc`); cls token and
+  positional table ~ N(0, 1). `pose_token` (B, dim) is appended as one extra token (the `pose_token`
+  baseline); `pose_context` (B, Tc, dim) is attended to in every block (the `cross_attention` baseline).
+  """
+  spec: TransformerSpec
+
+  @nn.compact
+  def __call__(self, tokens, *, train: bool, cln=None, pose_token=None, pose_context=None):
+    s = self.spec
+    b, n, _ = tokens.shape
+    if n + 1 > s.pos_len:
+      raise ValueError(f"{self.name}: {n} tokens need a positional table of {n + 1} rows, have {s.pos_len}")
+    x = layer_norm(Linear(s.dim, name="embed")(layer_norm(tokens)))  # (B, T, dim)
+    cls = self.param("cls", nn.initializers.normal(1.0), (1, 1, s.dim))
+    pos = self.param("pos", nn.initializers.normal(1.0), (1, s.pos_len, s.dim))
+    x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, s.dim)), x], axis=1) + pos[:, : n + 1]
+    if pose_token is not None:
+      x = jnp.concatenate([x, pose_token[:, None, :]], axis=1)
+    x = nn.Dropout(s.emb_dropout)(x, deterministic=not train)
+    x = TransformerEncoder(s.depth, s.heads, s.dim_head, s.mlp_dim, s.dropout,
+                           name="encoder")(x, train=train, cln=cln, pose_context=pose_context)
+    return x[:, 0]                                                     # (B, dim): the cls token
+
+
+def radar_patches(x: jax.Array, patch: Sequence[int]) -> jax.Array:
+  """(B, R, D) range-Doppler -> (B, (R/p1)(D/p2), p1*p2) patches, flattened in (p1 p2 c) order."""
+  b, r, d = x.shape
+  p1, p2 = patch
+  if r % p1 or d % p2:
+    raise ValueError(f"radar input {r}x{d} is not divisible by the patch {p1}x{p2}")
+  x = x.reshape(b, r // p1, p1, d // p2, p2).transpose(0, 1, 3, 2, 4)
+  return x.reshape(b, (r // p1) * (d // p2), p1 * p2)
+
+
+def audio_windows(x: jax.Array, window: int, hop: int) -> jax.Array:
+  """(B, C, L) waveform -> (B, num_windows, window * C) tokens, flattened in (l c) order, by a strided gather.
+
+  With L=1056, window 88 and hop 44 the starts are 0, 44, ..., 968: 23 windows (the reference's comment says
+  64; its numpy loop makes 23).
+  """
+  b, c, length = x.shape
+  if length < window:
+    raise ValueError(f"audio length {length} is shorter than one window ({window})")
+  num = (length - window) // hop + 1
+  idx = hop * jnp.arange(num)[:, None] + jnp.arange(window)[None, :]   # (num, window)
+  w = x[:, :, idx]                                                      # (B, C, num, window)
+  return w.transpose(0, 2, 3, 1).reshape(b, num, window * c)            # (B, num, window*C)
+
+
+class RadarViT(nn.Module):
+  """ViT over the (256, 16) range-Doppler map with 16x4 patches; returns the cls feature (B, dim)."""
+  spec: TransformerSpec
+  patch: Sequence[int] = (16, 4)
+
+  @nn.compact
+  def __call__(self, x, *, train: bool, **kw):
+    return TokenBackbone(self.spec, name="vit")(radar_patches(x, self.patch), train=train, **kw)
+
+
+class AudioEncoder(nn.Module):
+  """Transformer over 23 windows of the 4-mic waveform (reference `LIMUBertEnc`); returns (B, dim)."""
+  spec: TransformerSpec
+  window: int = 88
+  hop: int = 44
+
+  @nn.compact
+  def __call__(self, x, *, train: bool, **kw):
+    return TokenBackbone(self.spec, name="enc")(audio_windows(x, self.window, self.hop), train=train, **kw)

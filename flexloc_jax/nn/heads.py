@@ -1,0 +1,68 @@
+"""Adapters, the Gaussian output head, and the Gaussian losses.
+
+Reference quirks fixed here (ARCHITECTURE_REFERENCE.md section 10.1): the reference head applies the same
+`linear1` twice and never uses `linear2`, and it skips the covariance head's first output (slice 3:6 of 6).
+Our head has two distinct hidden layers and a covariance head of exactly three outputs, all used.
+"""
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from flexloc_jax.nn.layers import Linear, gelu
+
+
+class Adapter(nn.Module):
+  """Linear(in -> hidden), LeakyReLU(0.01), Linear(hidden -> out); Xavier weights (reference adapters.py)."""
+  hidden: int = 512
+  out: int = 256
+
+  @nn.compact
+  def __call__(self, x):
+    h = nn.leaky_relu(Linear(self.hidden, xavier=True, name="fc1")(x), 0.01)
+    return Linear(self.out, xavier=True, name="fc2")(h)
+
+
+def gaussian_from_logits(mean_logits, cov_logits, mean_scale):
+  """mean = (sigmoid(m) - 0.5) * 2 * scale; cov = L L^T + I with L = [[sp(c0), 0], [c2, sp(c1)]].
+
+  Args: mean_logits (..., 2), cov_logits (..., 3), mean_scale scalar or (2,). Returns mean (..., 2),
+  cov (..., 2, 2), in the units of `mean_scale` (cm). The `+ I` keeps cov positive definite (1 cm^2 floor).
+  """
+  mean = (jax.nn.sigmoid(mean_logits) - 0.5) * 2.0 * jnp.asarray(mean_scale, mean_logits.dtype)
+  d0, d1 = jax.nn.softplus(cov_logits[..., 0]), jax.nn.softplus(cov_logits[..., 1])
+  off = cov_logits[..., 2]
+  zero = jnp.zeros_like(d0)
+  chol = jnp.stack([jnp.stack([d0, zero], -1), jnp.stack([off, d1], -1)], -2)  # (..., 2, 2) lower
+  cov = chol @ jnp.swapaxes(chol, -1, -2) + jnp.eye(2, dtype=chol.dtype)
+  return mean, cov
+
+
+class GaussianHead(nn.Module):
+  """Fused feature (B, D) -> 2-D Gaussian: mean (B, 2) in cm within +-mean_scale, covariance (B, 2, 2)."""
+  hidden: int = 256
+  mean_scale: float = 200.0
+
+  @nn.compact
+  def __call__(self, x):
+    h = gelu(Linear(self.hidden, xavier=True, name="hidden_0")(x))
+    h = gelu(Linear(self.hidden, xavier=True, name="hidden_1")(h))
+    return gaussian_from_logits(Linear(2, name="mean")(h), Linear(3, name="cov")(h), self.mean_scale)
+
+
+def gaussian_nll(mean, cov, target):
+  """Full 2-D Gaussian negative log-likelihood -log N(target; mean, cov), including log(2 pi). (...,)"""
+  diff = target - mean
+  a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+  det = a * c - b * b
+  # Closed-form 2x2 inverse quadratic form: [dx dz] cov^-1 [dx dz]^T.
+  quad = (c * diff[..., 0] ** 2 - 2 * b * diff[..., 0] * diff[..., 1] + a * diff[..., 1] ** 2) / det
+  return 0.5 * (quad + jnp.log(det)) + math.log(2 * math.pi)
+
+
+def squared_error(mean, target):
+  """Per-sample MSE averaged over the 2 coordinates (cm^2), as the reference's MSELoss. (...,)"""
+  return jnp.mean(jnp.square(mean - target), axis=-1)

@@ -1,0 +1,55 @@
+"""Model summary without data: parameter counts and MACs per sample from XLA's cost analysis.
+
+  >>> summarize(config)
+  {'params': ..., 'trainable_params': ..., 'conditioning_params': ..., 'macs_per_sample': ..., ...}
+
+`macs_per_sample` = FLOPs / 2 of the compiled eval forward on ONE sample (all nodes and modalities present),
+as XLA's `cost_analysis()` counts them: a multiply-add is 2 FLOPs, so convolutions and matmuls count exactly;
+XLA also counts each elementwise op (bias add, norm, activation) as one FLOP, i.e. half a MAC here.
+"""
+from __future__ import annotations
+
+import jax
+
+from flexloc_jax import models
+
+
+def compiled_flops(fn, *args) -> float:
+  """FLOPs of `jax.jit(fn)(*args)` according to XLA's cost analysis of the compiled program."""
+  cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+  if isinstance(cost, (list, tuple)):  # older jax returned one dict per device program
+    cost = cost[0]
+  return float(cost["flops"])
+
+
+def forward_flops(config, variables=None) -> float:
+  """FLOPs of the eval forward for one sample of all nodes and modalities."""
+  model = models.build_model(config)
+  if variables is None:
+    variables = jax.eval_shape(lambda: models.init_variables(model, jax.random.key(0), config, 1))
+  inputs, pose, mask = models.dummy_inputs(config, 1)
+
+  def forward(v, inputs, pose, mask):
+    return model.apply(v, inputs, pose, mask, train=False)
+
+  return compiled_flops(forward, variables, inputs, pose, mask)
+
+
+def summarize(config) -> dict:
+  """Parameter counts (total, trainable, conditioning) and MACs/FLOPs per sample for `config`."""
+  model = models.build_model(config)
+  spec = models.ModelSpec.from_config(config)
+  variables = jax.eval_shape(lambda: models.init_variables(model, jax.random.key(0), config, 1))
+  params = variables["params"]
+  trainable = models.frozen_mask(params, spec)
+  flops = forward_flops(config, variables)
+  return {
+      "conditioning": spec.conditioning,
+      "size": config.size,
+      "params": models.count_params(params),
+      "trainable_params": sum(int(p.size) for p, t in zip(jax.tree.leaves(params), jax.tree.leaves(trainable))
+                              if t),
+      "conditioning_params": models.count_params(params, models.is_conditioning),
+      "macs_per_sample": int(round(flops / 2)),
+      "flops_per_sample": int(round(flops)),
+  }
