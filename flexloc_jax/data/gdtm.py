@@ -343,3 +343,311 @@ def _fsync_dir(path: str) -> None:
     pass
   finally:
     os.close(fd)
+
+
+# ---------------------------------------------------------------------------------------------- reader
+
+
+@dataclasses.dataclass(frozen=True)
+class SplitInfo:
+  """What `scan_split` learns from the key listings alone (no frame is decoded).
+
+  timestamps: (F,) int64, the sorted mocap timestamps; one frame is emitted per entry.
+  files: {('mocap', 0) or (modality, node_id): path of the HDF5 file}.
+  stream_timestamps: same keys -> (K,) int64 sorted top-level keys of that file.
+  """
+  split_dir: str
+  node_ids: tuple
+  modalities: tuple
+  timestamps: np.ndarray
+  files: dict
+  stream_timestamps: dict = dataclasses.field(repr=False)
+
+  @property
+  def num_frames(self) -> int:
+    return int(self.timestamps.shape[0])
+
+  def source_files(self) -> list:
+    """The split's HDF5 paths in FL's reading order: mocap, then mmwave, realsense, respeaker, zed per node."""
+    stem_of = {m: MODALITY_SOURCES[m][0] for m in self.modalities}
+    keys = sorted((k for k in self.files if k[0] != "mocap"),
+                  key=lambda k: (FILE_STEMS.index(stem_of[k[0]]), k[1]))
+    return [self.files[("mocap", 0)]] + [self.files[k] for k in keys]
+
+
+@dataclasses.dataclass
+class Frame:
+  """One decoded frame (a mocap timestamp plus the forward-filled node data at that moment).
+
+  `sensors` maps (modality, node_id) to the decoded array; a key is absent while that stream has not
+  produced any data yet (the frame reports it unavailable instead of zero-filling it). Arrays are shared
+  between consecutive frames when a stream is held (forward fill), so they are read-only.
+    camera (H, W, 3) uint8 RGB | depth (H, W) uint8 grayscale of the colour map
+    audio (4, 1056) float32 raw mics, right zero-padded | radar (256, 16) float32 raw heatmap units
+  """
+  index: int                 # Position of this frame in the split (0..F-1).
+  timestamp: int             # 13-digit milliseconds.
+  car_cm: np.ndarray         # (3,) float64 [x, y (vertical), z] cm; NaN cells filled from the last finite frame.
+  car_filled: bool           # True when car_cm was (partly) filled over a mocap dropout.
+  node_rot: np.ndarray       # (N, 3, 3) float64 global->local rotation per node (node_ids order).
+  node_pos_cm: np.ndarray    # (N, 3) float64 node position, cm.
+  sensors: dict
+
+  @property
+  def car_xz_cm(self) -> np.ndarray:
+    """(2,) the ground-plane target (x, z) in cm (FL: gt_pos[..., [0, 2]])."""
+    return self.car_cm[[0, 2]]
+
+  def available(self, modality: str, node: int) -> bool:
+    """Whether (modality, node) has data at this frame (seen at or before this timestamp)."""
+    return (modality, int(node)) in self.sensors
+
+
+def _open_h5(path: str) -> h5py.File:
+  if not os.path.isfile(path):
+    raise GdtmFormatError(f"{path}: missing file (a GDTM split needs {MOCAP_FILE} and node_N/"
+                          f"{{{','.join(FILE_STEMS)}}}.hdf5)")
+  try:
+    return h5py.File(path, "r")
+  except OSError as e:
+    reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+    raise GdtmFormatError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {reason}") from None
+
+
+def _parse_keys(keys, path: str) -> np.ndarray:
+  """Sorted int64 timestamps of a file's top-level keys; every key must be a 13-digit decimal string."""
+  keys = list(keys)
+  for k in keys:
+    if len(k) != TIMESTAMP_DIGITS or not k.isdigit() or not k.isascii():
+      raise GdtmFormatError(f"{path}: top-level key {k!r} is not a {TIMESTAMP_DIGITS}-digit millisecond timestamp")
+  ts = np.array([int(k) for k in keys], dtype=np.int64)
+  ts.sort()  # 13-digit keys: numeric order == h5py's alphabetical order (FL sorts the strings).
+  return ts
+
+
+def _validate_node_ids(node_ids) -> tuple:
+  ids = tuple(int(n) for n in node_ids)
+  if not ids or len(set(ids)) != len(ids) or min(ids) < 1:
+    raise ValueError(f"node_ids: expected distinct positive integers, got {node_ids!r}")
+  return ids
+
+
+def _validate_modalities(modalities) -> tuple:
+  mods = tuple(modalities)
+  bad = [m for m in mods if m not in MODALITY_SOURCES]
+  if bad or len(set(mods)) != len(mods):
+    raise ValueError(f"modalities: expected distinct names from {MODALITIES}, got {mods!r}")
+  return mods
+
+
+def scan_split(split_dir, node_ids: Sequence[int] = DEFAULT_NODE_IDS,
+               modalities: Sequence[str] = MODALITIES) -> SplitInfo:
+  """Opens every file of a split, validates the layout and key names, and returns the frame timestamps.
+
+  Cheap: only key listings and the first group of each file are read. Raises GdtmFormatError on a missing
+  directory/file, an unreadable HDF5 file, a non-13-digit key, a wrong group layout, or no frames at all.
+  """
+  split_dir = os.path.abspath(os.fspath(split_dir))
+  node_ids = _validate_node_ids(node_ids)
+  modalities = _validate_modalities(modalities)
+  if not os.path.isdir(split_dir):
+    raise GdtmFormatError(f"{split_dir}: split directory does not exist")
+  files = {("mocap", 0): os.path.join(split_dir, MOCAP_FILE)}
+  for n in node_ids:
+    node_dir = os.path.join(split_dir, f"node_{n}")
+    if not os.path.isdir(node_dir):
+      raise GdtmFormatError(f"{node_dir}: missing node directory (expected node_{n}/ with "
+                            f"{{{','.join(FILE_STEMS)}}}.hdf5)")
+    for m in modalities:
+      files[(m, n)] = os.path.join(node_dir, MODALITY_SOURCES[m][0] + ".hdf5")
+  stream_ts = {}
+  for key, path in files.items():
+    with _open_h5(path) as f:
+      names = list(f.keys())
+      stream_ts[key] = _parse_keys(names, path)
+      if names:  # Layout check on one group: /<ts>/mocap, or /<ts>/node_N/... in node files.
+        first = names[0]
+        want = "mocap" if key[0] == "mocap" else f"node_{key[1]}"
+        obj = f[first]
+        if not isinstance(obj, h5py.Group) or want not in obj:
+          raise GdtmFormatError(f"{path} /{first}: expected a group holding '{want}', found "
+                                f"{sorted(obj.keys()) if isinstance(obj, h5py.Group) else type(obj).__name__}")
+  timestamps = stream_ts[("mocap", 0)]
+  if timestamps.size == 0:
+    raise GdtmFormatError(f"{files[('mocap', 0)]}: no frames (no /<timestamp>/mocap groups)")
+  return SplitInfo(split_dir, node_ids, modalities, timestamps, files, stream_ts)
+
+
+class _MocapParser:
+  """Parses `/<ts>/mocap` JSON into (car (3,) m, node R (N,3,3), node T (N,3) m), caching rotation checks."""
+
+  def __init__(self, path: str, node_ids: tuple):
+    self.path = path
+    self.node_ids = node_ids
+    self._checked_rotations: set = set()
+
+  def __call__(self, raw, ts: int):
+    where = f"{self.path} /{ts}/mocap"
+    try:
+      objs = json.loads(raw)
+    except (TypeError, ValueError, UnicodeDecodeError) as e:
+      raise GdtmFormatError(f"{where}: expected a JSON list string, {type(e).__name__}: {e}") from None
+    if not isinstance(objs, list) or not all(isinstance(o, dict) for o in objs):
+      raise GdtmFormatError(f"{where}: expected a JSON list of objects, got {type(objs).__name__}")
+    for k, o in enumerate(objs):
+      if "type" not in o:
+        raise GdtmFormatError(f"{where}: entry {k} has no field 'type' (expected 'node' or 'truck')")
+    nodes = {}
+    for o in objs:
+      if o["type"] == "node":
+        if "id" not in o:
+          raise GdtmFormatError(f"{where}: a node entry has no field 'id'")
+        nodes[o["id"]] = o
+    cars = [o for o in objs if o["type"] == "truck"]
+    if len(cars) != 1:
+      raise GdtmFormatError(f"{where}: expected exactly one 'truck' entry (FlexLoc assumes one car), found {len(cars)}")
+    car = self._vector(cars[0], "position", 3, f"{where} truck")
+    rots, poss = [], []
+    for n in self.node_ids:
+      o = nodes.get(n - 1)  # GDTM ids are indices into [node1, node2, node3, ...]: node_N has id N-1.
+      if o is None:
+        raise GdtmFormatError(f"{where}: no node entry with id {n - 1} (for node_{n}); ids found {sorted(nodes)}")
+      pos = self._vector(o, "position", 3, f"{where} node id {n - 1}")
+      if not np.all(np.isfinite(pos)):
+        raise GdtmFormatError(f"{where} node id {n - 1}: position {pos.tolist()} is not finite")
+      rot = self._vector(o, "rotation", 9, f"{where} node id {n - 1}")
+      key = rot.tobytes()
+      if key not in self._checked_rotations:
+        try:
+          pose_lib.check_rotation(rot.reshape(3, 3), name=f"{where} node id {n - 1} rotation")
+        except pose_lib.PoseError as e:
+          raise GdtmFormatError(str(e)) from None
+        self._checked_rotations.add(key)
+      rots.append(rot.reshape(3, 3))
+      poss.append(pos)
+    return car, np.stack(rots), np.stack(poss)
+
+  @staticmethod
+  def _vector(obj: dict, field: str, size: int, where: str) -> np.ndarray:
+    if field not in obj:
+      raise GdtmFormatError(f"{where}: missing field '{field}'")
+    try:
+      v = np.asarray(obj[field], dtype=np.float64)
+    except (TypeError, ValueError):
+      raise GdtmFormatError(f"{where}: field '{field}' is not a list of numbers: {obj[field]!r}") from None
+    if v.shape != (size,):
+      raise GdtmFormatError(f"{where}: field '{field}' expected {size} numbers, got shape {v.shape}")
+    return v
+
+
+def _read_raw(f: h5py.File, path: str, ts: int, node: int, key: str):
+  """The raw array of /<ts>/node_N/<key>, or None where this timestamp has no such dataset."""
+  grp = f.get(f"{ts}/node_{node}")
+  if grp is None:
+    return None
+  if not isinstance(grp, h5py.Group):
+    raise GdtmFormatError(f"{path} /{ts}/node_{node}: expected a group, found a dataset")
+  ds = grp.get(key)
+  if ds is None:
+    return None
+  if not isinstance(ds, h5py.Dataset):
+    raise GdtmFormatError(f"{path} /{ts}/node_{node}/{key}: expected a dataset, found a group")
+  try:
+    return ds[()]
+  except OSError as e:  # A chunk that fails to inflate, a truncated file, ...
+    raise GdtmFormatError(f"{path} /{ts}/node_{node}/{key}: unreadable dataset: {str(e).splitlines()[0]}") from None
+
+
+def _decode(modality: str, raw, where: str, audio_len: int, radar_hw: tuple) -> np.ndarray:
+  """Decodes one raw dataset value as FL's cacher does (GDTM_FORMAT.md section 4); returns a read-only array."""
+  a = np.asarray(raw)
+  if modality in ("camera", "depth"):
+    # JPEG bytes: 1-D uint8 (very old OpenCV gave (N, 1), so flatten a single column too).
+    if a.dtype != np.uint8 or not (a.ndim == 1 or (a.ndim == 2 and a.shape[1] == 1)) or a.size == 0:
+      raise GdtmFormatError(f"{where}: expected JPEG bytes as a 1-D uint8 array, got {a.dtype} {a.shape}")
+    flag = cv2.IMREAD_COLOR if modality == "camera" else cv2.IMREAD_GRAYSCALE  # Depth: luma of the colour map.
+    img = cv2.imdecode(a.reshape(-1), flag)
+    if img is None:
+      raise GdtmFormatError(f"{where}: undecodable JPEG ({a.size} bytes)")
+    if modality == "camera":
+      img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # GDTM stores BGR; the networks see RGB.
+    out = img
+  elif modality == "audio":
+    if a.dtype.kind != "f" or a.ndim != 2 or a.shape[1] != AUDIO_COLUMNS or not 1 <= a.shape[0] <= audio_len:
+      raise GdtmFormatError(f"{where}: expected float (n<={audio_len}, {AUDIO_COLUMNS}) samples, got {a.dtype} {a.shape}")
+    out = np.zeros((4, audio_len), np.float32)  # FL pads short chunks (its padding also turned them float64).
+    out[:, :a.shape[0]] = a[:, 1:5].T  # Raw microphones are columns 1..4.
+  elif modality == "radar":
+    if a.dtype.kind != "f" or a.shape != tuple(radar_hw):
+      raise GdtmFormatError(f"{where}: expected float {tuple(radar_hw)} range-Doppler, got {a.dtype} {a.shape}")
+    out = a.astype(np.float32, copy=False)
+  else:  # pragma: no cover - _validate_modalities guards this.
+    raise ValueError(modality)
+  out.flags.writeable = False
+  return out
+
+
+def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: Sequence[str] = MODALITIES, *,
+                audio_len: int = AUDIO_LEN, radar_hw: tuple = RADAR_HW) -> Iterator[Frame]:
+  """Yields one decoded `Frame` per mocap timestamp, in time order, streaming (one frame in memory).
+
+  `split` is a split directory or the `SplitInfo` of `scan_split` (then its node_ids/modalities are used).
+  Semantics of FL's cacher (GDTM_FORMAT.md section 4): all timestamps of all files are visited in sorted
+  order with one running buffer that node data overwrites (forward fill, never cleared); a frame is
+  emitted at each mocap timestamp after that timestamp's node data is applied. Deviation: leading frames
+  whose streams have not produced data yet are not dropped; those (modality, node) are unavailable.
+  NaN car cells take the last fully finite car position; a non-finite first frame is an error.
+  """
+  info = split if isinstance(split, SplitInfo) else scan_split(split, node_ids, modalities)
+  streams = [k for k in info.files if k[0] != "mocap"]
+  mocap_path = info.files[("mocap", 0)]
+  files = {}
+  try:
+    for key, path in info.files.items():
+      files[key] = _open_h5(path)
+    parse = _MocapParser(mocap_path, info.node_ids)
+    # Every timestamp of every file, in order; a per-stream cursor says whether it has this timestamp.
+    all_ts = np.unique(np.concatenate([info.stream_timestamps[k] for k in info.files]))
+    cursor = {k: 0 for k in streams}
+    raw = {}        # (modality, node) -> latest raw value and the timestamp it came from.
+    decoded = {}    # (modality, node) -> decoded array of `raw`, made lazily at emission.
+    dirty = set()
+    mocap_ts = info.timestamps
+    frame_index = 0
+    last_finite = None
+    for ts in all_ts.tolist():
+      for k in streams:
+        kts = info.stream_timestamps[k]
+        c = cursor[k]
+        if c < kts.shape[0] and kts[c] == ts:
+          cursor[k] = c + 1
+          value = _read_raw(files[k], info.files[k], ts, k[1], MODALITY_SOURCES[k[0]][1])
+          if value is not None:  # A timestamp can lack a dataset (e.g. a skipped radar frame): keep holding.
+            raw[k] = (value, ts)
+            dirty.add(k)
+      if frame_index >= mocap_ts.shape[0] or mocap_ts[frame_index] != ts:
+        continue
+      ds = files[("mocap", 0)].get(f"{ts}/mocap")
+      if not isinstance(ds, h5py.Dataset):
+        raise GdtmFormatError(f"{mocap_path} /{ts}: expected a dataset 'mocap' (JSON string)")
+      car_m, node_rot, node_pos_m = parse(ds[()], ts)
+      car_cm = car_m * 100.0
+      filled = not np.all(np.isfinite(car_cm))
+      if filled:
+        if last_finite is None:
+          raise GdtmFormatError(f"{mocap_path} /{ts}/mocap: first frame has no finite car position "
+                                f"{car_m.tolist()}; cannot forward-fill a mocap dropout at the start")
+        car_cm = np.where(np.isfinite(car_cm), car_cm, last_finite)
+      else:
+        last_finite = car_cm
+      for k in dirty:
+        value, vts = raw[k]
+        where = f"{info.files[k]} /{vts}/node_{k[1]}/{MODALITY_SOURCES[k[0]][1]}"
+        decoded[k] = _decode(k[0], value, where, audio_len, radar_hw)
+      dirty.clear()
+      yield Frame(index=frame_index, timestamp=int(ts), car_cm=car_cm, car_filled=filled,
+                  node_rot=node_rot, node_pos_cm=node_pos_m * 100.0, sensors=dict(decoded))
+      frame_index += 1
+  finally:
+    for f in files.values():
+      f.close()

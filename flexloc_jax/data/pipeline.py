@@ -1,0 +1,554 @@
+"""Cached input pipeline: a GDTM split -> preprocessed fixed-shape arrays on disk -> batches.
+
+  split = pipeline.open_split("data/synthetic-cpu/train", config.data)   # builds the cache the first time
+  it = pipeline.BatchIterator(split, 32, shuffle=True, seed=0)            # infinite, reshuffled per epoch
+  batch = next(it)                                                        # dict, see flexloc_jax.data
+  state = it.get_state(); ...; it.set_state(state)                        # exact resume
+
+  for batch in pipeline.BatchIterator(split, 64, shuffle=False, drop_remainder=False):  # one eval pass
+    ...  # the last batch is padded to 64 rows with batch['valid'] False
+
+Preprocessing runs once per (source files, preprocessing config): the cache lives in
+`<cache_root>/<split_name>-<hash16>/` (one .npy per batch key, read with np.load(mmap_mode='r')), so
+opening an unchanged split is instant and memory does not grow with the dataset. A build writes into a
+temporary sibling directory and renames it into place, so a cache directory is complete or absent.
+
+Letters: F frames in the split, B batch, N nodes, M modalities, V views.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import mmap
+import os
+import re
+import shutil
+import sys
+import time
+import uuid
+from typing import Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from flexloc_jax import pose as pose_lib
+from flexloc_jax.data import gdtm
+
+# Bump whenever the cached arrays would change for the same inputs and config.
+PIPELINE_VERSION = 1
+META_FILE = "meta.json"
+VIEWS_FILE = "views.json"
+CHUNK_FRAMES = 64                 # Frames preprocessed per write; bounds build memory.
+VIEW_ROT_TOL = 1e-4               # Two frames share a view when their node poses agree within these.
+VIEW_POS_TOL_CM = 0.01
+_RELEASE_BYTES = 64 << 20         # Drop mapped cache pages from our RSS after this many bytes are gathered.
+_TMP_RE = re.compile(r"^\..+\.tmp-(\d+)-[0-9a-f]+$")
+
+
+# ---------------------------------------------------------------------------------------------- preprocessing
+
+
+def stretch_resize(image: np.ndarray, hw: Sequence[int]) -> np.ndarray:
+  """Resizes a uint8 (H, W[, 3]) image to `hw` (INTER_AREA) and min-max stretches it to uint8 0..255.
+
+  The reference min-max scales each image to [0, 1] with one min and max over all channels
+  (cv2.normalize NORM_MINMAX); we store that stretch as uint8. Resizing is done in float32 first so the
+  stretch of a dark (poor-light) image is not quantised twice, and a constant image becomes zeros, as
+  cv2.normalize makes it.
+  """
+  h, w = int(hw[0]), int(hw[1])
+  x = image.astype(np.float32)
+  if x.shape[:2] != (h, w):
+    x = cv2.resize(x, (w, h), interpolation=cv2.INTER_AREA)
+  lo, hi = float(x.min()), float(x.max())
+  if hi <= lo:
+    return np.zeros(x.shape, np.uint8)
+  return np.rint((x - lo) * (255.0 / (hi - lo))).astype(np.uint8)
+
+
+def normalize_radar(range_doppler: np.ndarray, mean: float, std: float) -> np.ndarray:
+  """(x - mean) / std as float32. GDTM's own loader uses mean 4353, std 705 (FL feeds raw values)."""
+  return ((range_doppler.astype(np.float32) - np.float32(mean)) / np.float32(std)).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------- config + key
+
+
+def _field(cfg, name):
+  return cfg[name] if isinstance(cfg, dict) else getattr(cfg, name)
+
+
+def preprocess_config(data_config) -> dict:
+  """The fields of `config.data` that change the cached arrays (and so the cache key), JSON-ready."""
+  modalities = tuple(_field(data_config, "modalities"))
+  gdtm._validate_modalities(modalities)
+  return {
+      "camera_hw": [int(v) for v in _field(data_config, "camera_hw")],
+      "depth_hw": [int(v) for v in _field(data_config, "depth_hw")],
+      "radar_hw": [int(v) for v in _field(data_config, "radar_hw")],
+      "radar_mean": float(_field(data_config, "radar_mean")),
+      "radar_std": float(_field(data_config, "radar_std")),
+      "audio_len": int(_field(data_config, "audio_len")),
+      "audio_channels": int(_field(data_config, "audio_channels")),
+      "modalities": list(modalities),
+      "num_nodes": int(_field(data_config, "num_nodes")),
+      "version": PIPELINE_VERSION,
+  }
+
+
+def _source_files(split_dir: str, pre: dict) -> list:
+  """The split's files this config reads (FL order), plus the parent's views.json when present."""
+  paths = [os.path.join(split_dir, gdtm.MOCAP_FILE)]
+  stems = [gdtm.MODALITY_SOURCES[m][0] for m in pre["modalities"]]
+  for stem in gdtm.FILE_STEMS:
+    if stem in stems:
+      paths += [os.path.join(split_dir, f"node_{n}", f"{stem}.hdf5") for n in range(1, pre["num_nodes"] + 1)]
+  views = os.path.join(os.path.dirname(split_dir), VIEWS_FILE)
+  if os.path.isfile(views):
+    paths.append(views)
+  return paths
+
+
+def cache_key(split_dir, data_config) -> dict:
+  """The dict hashed into the cache name: every source's (path, size, mtime_ns) and the preprocessing config."""
+  split_dir = os.path.realpath(os.fspath(split_dir))
+  pre = preprocess_config(data_config)
+  sources = []
+  for p in _source_files(split_dir, pre):
+    try:
+      st = os.stat(p)
+    except FileNotFoundError:
+      # Let the reader name exactly what is missing (file vs node directory vs split).
+      gdtm.scan_split(split_dir, range(1, pre["num_nodes"] + 1), pre["modalities"])
+      raise gdtm.GdtmFormatError(f"{p}: missing file") from None
+    sources.append({"path": p, "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+  return {"sources": sources, "config": pre}
+
+
+def _hash16(key: dict) -> str:
+  return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def default_cache_root(split_dir, data_config) -> str:
+  """`data_config.cache_dir` when set, else `<dataset root>/.cache` (the split directory's parent)."""
+  cache_dir = _field(data_config, "cache_dir") if _has_field(data_config, "cache_dir") else ""
+  if cache_dir:
+    return os.path.abspath(cache_dir)
+  return os.path.join(os.path.dirname(os.path.realpath(os.fspath(split_dir))), ".cache")
+
+
+def _has_field(cfg, name) -> bool:
+  return name in cfg if isinstance(cfg, dict) else hasattr(cfg, name)
+
+
+# ---------------------------------------------------------------------------------------------- views
+
+
+def _load_views_json(path: str, num_nodes: int) -> list:
+  """[(name, split, rot (N,3,3), pos_cm (N,3))] from views.json; one-line ValueError when malformed."""
+  try:
+    with open(path) as fh:
+      doc = json.load(fh)
+    out = []
+    for k, v in enumerate(doc["views"]):
+      nodes = {int(n["id"]): n for n in v["nodes"]}
+      rot = np.stack([np.asarray(nodes[i]["rotation"], np.float64).reshape(3, 3) for i in range(num_nodes)])
+      pos = np.stack([np.asarray(nodes[i]["position"], np.float64).reshape(3) for i in range(num_nodes)]) * 100.0
+      out.append((str(v["name"]), str(v.get("split", "")), rot, pos))
+    return out
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise ValueError(f"{path}: expected {{'views': [{{'name', 'split', 'nodes': [{{'id', 'position', "
+                     f"'rotation'}}]}}]}} with node ids 0..{num_nodes - 1}: {type(e).__name__}: {e}") from None
+
+
+def _name_views(view_poses: list, split_dir: str, num_nodes: int) -> list:
+  """Names each distinct view pose from the parent's views.json (pose match), else `view<k>`."""
+  path = os.path.join(os.path.dirname(split_dir), VIEWS_FILE)
+  known = _load_views_json(path, num_nodes) if os.path.isfile(path) else []
+  split_name = os.path.basename(split_dir)
+  names = []
+  for k, (rot, pos) in enumerate(view_poses):
+    matches = [(name, split) for name, split, r, p in known
+               if np.abs(r - rot).max() <= VIEW_ROT_TOL and np.abs(p - pos).max() <= 100 * VIEW_POS_TOL_CM]
+    # Prefer a view listed for this split when two listed views share a placement.
+    matches.sort(key=lambda m: m[1] != split_name)
+    names.append(matches[0][0] if matches else f"view{k}")
+  return names
+
+
+class _ViewGrouper:
+  """Assigns view ids = index of the distinct node-pose set, in order of first appearance."""
+
+  def __init__(self):
+    self.poses = []   # [(rot (N,3,3), pos_cm (N,3))]
+    self._last = -1
+
+  def __call__(self, rot: np.ndarray, pos_cm: np.ndarray) -> int:
+    # The pose is constant within a view and views come in runs, so try the last match first.
+    order = ([self._last] if self._last >= 0 else []) + list(range(len(self.poses)))
+    for v in order:
+      r, p = self.poses[v]
+      if np.abs(r - rot).max() <= VIEW_ROT_TOL and np.abs(p - pos_cm).max() <= VIEW_POS_TOL_CM:
+        self._last = v
+        return v
+    self.poses.append((rot.copy(), pos_cm.copy()))
+    self._last = len(self.poses) - 1
+    return self._last
+
+
+# ---------------------------------------------------------------------------------------------- building
+
+
+class _NpyWriter:
+  """Writes a .npy of known shape sequentially, chunk by chunk (no memmap, so build RSS stays flat)."""
+
+  def __init__(self, path: str, dtype, shape: tuple):
+    self.path, self.dtype, self.shape = path, np.dtype(dtype), tuple(shape)
+    self._fh = open(path, "wb")
+    np.lib.format.write_array_header_1_0(
+        self._fh, {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False, "shape": self.shape})
+    self.rows = 0
+
+  def write(self, rows: np.ndarray) -> None:
+    rows = np.ascontiguousarray(rows, dtype=self.dtype)
+    assert rows.shape[1:] == self.shape[1:], (self.path, rows.shape, self.shape)
+    self._fh.write(rows.data)
+    self.rows += rows.shape[0]
+
+  def close(self) -> None:
+    if self.rows != self.shape[0]:
+      raise RuntimeError(f"{self.path}: wrote {self.rows} rows, expected {self.shape[0]}")
+    self._fh.flush()
+    os.fsync(self._fh.fileno())
+    self._fh.close()
+
+  def discard(self) -> None:
+    if not self._fh.closed:
+      self._fh.close()
+
+
+def _array_specs(pre: dict, num_frames: int) -> dict:
+  """name -> (dtype, shape) of every cached array (the batch contract without the batch axis)."""
+  f, n, m = num_frames, pre["num_nodes"], len(pre["modalities"])
+  specs = {}
+  if "camera" in pre["modalities"]:
+    specs["camera"] = (np.uint8, (f, n, *pre["camera_hw"], 3))
+  if "depth" in pre["modalities"]:
+    specs["depth"] = (np.uint8, (f, n, *pre["depth_hw"]))
+  if "audio" in pre["modalities"]:
+    specs["audio"] = (np.float32, (f, n, pre["audio_channels"], pre["audio_len"]))
+  if "radar" in pre["modalities"]:
+    specs["radar"] = (np.float32, (f, n, *pre["radar_hw"]))
+  specs.update({
+      "pose7": (np.float32, (f, n, 7)),
+      "node_rot": (np.float32, (f, n, 3, 3)),
+      "node_pos": (np.float32, (f, n, 3)),
+      "modality_mask": (np.bool_, (f, n, m)),
+      "target": (np.float32, (f, 2)),
+      "view": (np.int32, (f,)),
+      "frame": (np.int32, (f,)),
+      "timestamp": (np.int64, (f,)),
+  })
+  return specs
+
+
+class _Progress:
+  """A throttled stderr progress line with frames/s and ETA (carriage return on a terminal)."""
+
+  def __init__(self, label: str, total: int, enabled: bool):
+    self.label, self.total, self.enabled = label, total, enabled
+    self.tty = enabled and sys.stderr.isatty()
+    self.start = self._last = time.monotonic()
+
+  def update(self, done: int, final: bool = False) -> None:
+    if not self.enabled:
+      return
+    now = time.monotonic()
+    if not final and now - self._last < (1.0 if self.tty else 10.0):
+      return
+    self._last = now
+    rate = done / max(now - self.start, 1e-9)
+    eta = (self.total - done) / rate if rate > 0 else float("inf")
+    line = f"[cache] {self.label}: {done}/{self.total} frames, {rate:.1f} frames/s, ETA {eta:.0f}s"
+    end = "\n" if final or not self.tty else ""
+    sys.stderr.write(("\r" if self.tty else "") + line + end)
+    sys.stderr.flush()
+
+
+def _clean_stale_temp_dirs(cache_root: str) -> None:
+  """Removes temporary build dirs left by killed processes (their pid no longer runs)."""
+  try:
+    names = os.listdir(cache_root)
+  except FileNotFoundError:
+    return
+  for name in names:
+    m = _TMP_RE.match(name)
+    if not m:
+      continue
+    pid = int(m.group(1))
+    alive = pid != os.getpid()
+    if alive:
+      try:
+        os.kill(pid, 0)
+      except ProcessLookupError:
+        alive = False
+      except PermissionError:
+        pass  # Someone else's live process.
+    if not alive:
+      shutil.rmtree(os.path.join(cache_root, name), ignore_errors=True)
+
+
+def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress: bool) -> None:
+  """Streams the reader into a temp dir of .npy files, then renames it to `final_dir`."""
+  node_ids = tuple(range(1, pre["num_nodes"] + 1))
+  modalities = tuple(pre["modalities"])
+  info = gdtm.scan_split(split_dir, node_ids, modalities)
+  num_frames, num_nodes = info.num_frames, len(node_ids)
+  cache_root, final_name = os.path.split(final_dir)
+  os.makedirs(cache_root, exist_ok=True)
+  _clean_stale_temp_dirs(cache_root)
+  tmp_dir = os.path.join(cache_root, f".{final_name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+  os.makedirs(tmp_dir)
+  writers = {}
+  try:
+    specs = _array_specs(pre, num_frames)
+    writers = {name: _NpyWriter(os.path.join(tmp_dir, name + ".npy"), dt, shape) for name, (dt, shape) in specs.items()}
+    grouper = _ViewGrouper()
+    bar = _Progress(os.path.basename(split_dir), num_frames, progress)
+    chunk = {name: np.zeros((CHUNK_FRAMES,) + shape[1:], dt) for name, (dt, shape) in specs.items()}
+    rot64 = np.zeros((CHUNK_FRAMES, num_nodes, 3, 3))   # pose7 is computed per chunk from these.
+    pos64_cm = np.zeros((CHUNK_FRAMES, num_nodes, 3))
+    filled_frames = 0
+    done = 0
+
+    def flush(rows: int) -> None:
+      p7 = pose_lib.pose7(rot64[:rows], pos64_cm[:rows] / 100.0)  # Position in metres (DESIGN.md).
+      chunk["pose7"][:rows] = np.asarray(p7, np.float32)
+      for name, w in writers.items():
+        w.write(chunk[name][:rows])
+
+    row = 0
+    for fr in gdtm.iter_frames(info, audio_len=pre["audio_len"], radar_hw=tuple(pre["radar_hw"])):
+      for j, n in enumerate(node_ids):
+        for k, m in enumerate(modalities):
+          x = fr.sensors.get((m, n))
+          chunk["modality_mask"][row, j, k] = x is not None
+          if x is None:
+            chunk[m][row, j] = 0  # Masked; never read as data.
+          elif m == "camera":
+            chunk[m][row, j] = stretch_resize(x, pre["camera_hw"])
+          elif m == "depth":
+            chunk[m][row, j] = stretch_resize(x, pre["depth_hw"])
+          elif m == "audio":
+            chunk[m][row, j] = x
+          else:
+            chunk[m][row, j] = normalize_radar(x, pre["radar_mean"], pre["radar_std"])
+      rot64[row], pos64_cm[row] = fr.node_rot, fr.node_pos_cm
+      chunk["node_rot"][row] = fr.node_rot
+      chunk["node_pos"][row] = fr.node_pos_cm
+      chunk["target"][row] = fr.car_xz_cm
+      chunk["view"][row] = grouper(fr.node_rot, fr.node_pos_cm)
+      chunk["frame"][row] = fr.index
+      chunk["timestamp"][row] = fr.timestamp
+      filled_frames += fr.car_filled
+      row += 1
+      done += 1
+      if row == CHUNK_FRAMES:
+        flush(row)
+        row = 0
+      bar.update(done)
+    if row:
+      flush(row)
+    for w in writers.values():
+      w.close()
+    elapsed = time.monotonic() - bar.start
+    bar.update(done, final=True)
+    meta = {
+        "version": PIPELINE_VERSION,
+        "split_dir": split_dir,
+        "key": key,
+        "num_frames": num_frames,
+        "num_views": len(grouper.poses),
+        "view_names": _name_views(grouper.poses, split_dir, num_nodes),
+        "modalities": list(modalities),
+        "car_filled_frames": int(filled_frames),
+        "build_seconds": elapsed,
+        "build_frames_per_s": num_frames / max(elapsed, 1e-9),
+        "arrays": {name: {"dtype": np.dtype(dt).str, "shape": list(shape)} for name, (dt, shape) in specs.items()},
+    }
+    with open(os.path.join(tmp_dir, META_FILE), "w") as fh:
+      json.dump(meta, fh, indent=1)
+      fh.flush()
+      os.fsync(fh.fileno())
+    gdtm._fsync_dir(tmp_dir)
+    try:
+      os.rename(tmp_dir, final_dir)
+    except OSError:
+      if not os.path.isfile(os.path.join(final_dir, META_FILE)):
+        raise
+      shutil.rmtree(tmp_dir, ignore_errors=True)  # Another process finished the same cache first; use it.
+    gdtm._fsync_dir(cache_root)
+  except BaseException:  # Including KeyboardInterrupt: leave no half cache behind.
+    for w in writers.values():
+      w.discard()
+    shutil.rmtree(tmp_dir, ignore_errors=True)
+    raise
+
+
+# ---------------------------------------------------------------------------------------------- reading
+
+
+class CachedSplit:
+  """A preprocessed split: memory-mapped fixed-shape arrays, gathered into batch dicts by `get`."""
+
+  def __init__(self, cache_dir: str):
+    self.cache_dir = cache_dir
+    with open(os.path.join(cache_dir, META_FILE)) as fh:
+      self.meta = json.load(fh)
+    self.arrays = {}
+    for name, spec in self.meta["arrays"].items():
+      a = np.load(os.path.join(cache_dir, name + ".npy"), mmap_mode="r")
+      if a.dtype.str != spec["dtype"] or list(a.shape) != spec["shape"]:
+        raise ValueError(f"{cache_dir}/{name}.npy: expected {spec['dtype']} {spec['shape']}, got {a.dtype.str} "
+                         f"{list(a.shape)}; delete the cache directory to rebuild it")
+      self.arrays[name] = a
+    self._gathered = 0
+
+  def __len__(self) -> int:
+    return int(self.meta["num_frames"])
+
+  @property
+  def num_views(self) -> int:
+    return int(self.meta["num_views"])
+
+  @property
+  def view_names(self) -> list:
+    """Name of each view id (from views.json by pose, else `view<k>`)."""
+    return list(self.meta["view_names"])
+
+  @property
+  def modalities(self) -> tuple:
+    return tuple(self.meta["modalities"])
+
+  def get(self, indices) -> dict:
+    """The batch dict (flexloc_jax.data contract) of frames `indices` (B,), all rows `valid`."""
+    idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+    if idx.size and (idx.min() < 0 or idx.max() >= len(self)):
+      raise IndexError(f"{self.cache_dir}: frame indices must be in [0, {len(self)}), got {idx.min()}..{idx.max()}")
+    batch = {name: np.array(a[idx]) for name, a in self.arrays.items()}  # Copies out of the mapping.
+    batch["valid"] = np.ones(idx.shape, np.bool_)
+    self._gathered += sum(v.nbytes for v in batch.values())
+    if self._gathered >= _RELEASE_BYTES:
+      self.release_pages()
+    return batch
+
+  def release_pages(self) -> None:
+    """Unmaps the touched cache pages from this process (they stay in the OS page cache).
+
+    Without this, a full pass over a memory-mapped cache keeps every page resident in our RSS, so peak
+    memory would grow with the dataset size.
+    """
+    self._gathered = 0
+    for a in self.arrays.values():
+      m = getattr(a, "_mmap", None)
+      if m is not None and hasattr(m, "madvise"):
+        m.madvise(mmap.MADV_DONTNEED)
+
+
+def open_split(split_dir, data_config, cache_root=None, *, progress: bool = True) -> CachedSplit:
+  """Opens the preprocessed cache of a GDTM split, building it first when it is missing or stale.
+
+  The cache directory is `<cache_root>/<split_name>-<hash16>`, the hash covering the source files'
+  paths/sizes/mtimes and `preprocess_config(data_config)`. cache_root None -> `data_config.cache_dir`
+  when non-empty, else `<split_dir>/../.cache`.
+  """
+  split_dir = os.path.realpath(os.fspath(split_dir))
+  if not os.path.isdir(split_dir):
+    raise gdtm.GdtmFormatError(f"{split_dir}: split directory does not exist")
+  root = os.path.abspath(cache_root) if cache_root else default_cache_root(split_dir, data_config)
+  key = cache_key(split_dir, data_config)
+  final_dir = os.path.join(root, f"{os.path.basename(split_dir)}-{_hash16(key)}")
+  if not os.path.isfile(os.path.join(final_dir, META_FILE)):
+    if os.path.exists(final_dir):
+      raise ValueError(f"{final_dir}: cache directory without {META_FILE} (not made by this pipeline); delete it")
+    _build_cache(split_dir, key["config"], key, final_dir, progress)
+  return CachedSplit(final_dir)
+
+
+# ---------------------------------------------------------------------------------------------- batches
+
+
+class BatchIterator:
+  """Fixed-shape batches over a CachedSplit, deterministic and resumable.
+
+  shuffle=True: infinite over epochs, epoch e visiting np.random.default_rng((seed, e)).permutation(F).
+  shuffle=False: one pass in frame order, then StopIteration.
+  drop_remainder=False pads the final short batch to `batch_size` by repeating its last frame with
+  `valid` False on the padding rows, so every batch has the same shapes.
+  """
+
+  def __init__(self, split: CachedSplit, batch_size: int, *, shuffle: bool = True, seed: int = 0,
+               drop_remainder: bool = True):
+    self.split = split
+    self.batch_size = int(batch_size)
+    self.shuffle = bool(shuffle)
+    self.seed = int(seed)
+    self.drop_remainder = bool(drop_remainder)
+    n = len(split)
+    if self.batch_size < 1:
+      raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+    if self.seed < 0:
+      raise ValueError(f"seed: expected >= 0, got {seed}")
+    if self.drop_remainder and n < self.batch_size:
+      raise ValueError(f"{split.cache_dir}: {n} frames < batch_size {self.batch_size} with drop_remainder=True "
+                       "gives no batches")
+    # Samples of one epoch that are served: full batches only when dropping the remainder.
+    self._limit = n - n % self.batch_size if self.drop_remainder else n
+    self._epoch = 0
+    self._position = 0            # Samples of the current epoch already served.
+    self._order_epoch = -1
+    self._order = None
+
+  def __len__(self) -> int:
+    """Batches per epoch."""
+    return -(-self._limit // self.batch_size)
+
+  def _epoch_order(self) -> np.ndarray:
+    if self._order_epoch != self._epoch:
+      n = len(self.split)
+      self._order = (np.random.default_rng((self.seed, self._epoch)).permutation(n) if self.shuffle
+                     else np.arange(n))
+      self._order_epoch = self._epoch
+    return self._order
+
+  def __iter__(self) -> Iterator[dict]:
+    return self
+
+  def __next__(self) -> dict:
+    if self._position >= self._limit:
+      if not self.shuffle:
+        raise StopIteration
+      self._epoch += 1
+      self._position = 0
+    order = self._epoch_order()
+    idx = order[self._position:min(self._position + self.batch_size, self._limit)]
+    self._position += idx.shape[0]
+    pad = self.batch_size - idx.shape[0]
+    if pad == 0:
+      return self.split.get(idx)
+    batch = self.split.get(np.concatenate([idx, np.full(pad, idx[-1])]))  # (B, ...) edge-padded
+    batch["valid"][idx.shape[0]:] = False
+    return batch
+
+  def get_state(self) -> dict:
+    """JSON-serialisable position: {'epoch', 'position' (samples served this epoch), 'seed'}."""
+    return {"epoch": int(self._epoch), "position": int(self._position), "seed": int(self.seed)}
+
+  def set_state(self, state: dict) -> None:
+    """Restores `get_state()` output; the following batches equal those of the uninterrupted iterator."""
+    epoch, position, seed = int(state["epoch"]), int(state["position"]), int(state["seed"])
+    if seed != self.seed:
+      raise ValueError(f"iterator state: seed {seed} does not match this iterator's seed {self.seed}")
+    if epoch < 0 or not 0 <= position <= self._limit:
+      raise ValueError(f"iterator state: epoch {epoch} / position {position} out of range (0..{self._limit})")
+    self._epoch, self._position = epoch, position
