@@ -195,9 +195,17 @@ def dummy_inputs(config, batch_size: int = 1, dtype=jnp.float32):
 
 
 def init_variables(model: FlexLoc, rng: jax.Array, config, batch_size: int = 2):
-  """Initialises {'params', 'batch_stats'} from dummy inputs of the configured shapes."""
+  """Initialises {'params', 'batch_stats'} from dummy inputs of the configured shapes.
+
+  Jitted: one XLA compilation is much cheaper than compiling each of the hundreds of eager init ops.
+  """
   inputs, pose, mask = dummy_inputs(config, batch_size)
-  return model.init({"params": rng, "dropout": rng}, inputs, pose, mask, train=False)
+
+  @jax.jit
+  def init(rng, inputs, pose, mask):
+    return model.init({"params": rng, "dropout": rng}, inputs, pose, mask, train=False)
+
+  return init(rng, inputs, pose, mask)
 
 
 def _path_names(path) -> list[str]:

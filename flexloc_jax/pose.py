@@ -46,33 +46,48 @@ def matrix_to_quat(rotation: jax.Array) -> jax.Array:
   This is the branch rule of scipy's `Rotation.from_matrix` (Markley's method): choose the largest of
   (R00, R11, R22, trace) and build the quaternion from the column that is best conditioned for it, then
   normalise. scipy does not canonicalise the sign (w may be negative), and neither do we.
+
+  A numpy input is computed in numpy float64 (the data pipeline's path), which reproduces scipy's sign
+  exactly. A jax input (e.g. under jit) is computed in its own dtype; where two branch criteria tie within
+  float32 precision (e.g. a 90-degree rotation about one axis, R00 = trace = 1), float32 may take the other
+  branch and return -q, the same rotation.
   """
-  r = jnp.asarray(rotation)
+  xp = np if isinstance(rotation, np.ndarray) else jnp
+  r = np.asarray(rotation, np.float64) if xp is np else jnp.asarray(rotation)
   r00, r11, r22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
   trace = r00 + r11 + r22
-  decision = jnp.stack([r00, r11, r22, trace], axis=-1)
-  choice = jnp.argmax(decision, axis=-1)  # First maximum on ties, like numpy.
+  decision = xp.stack([r00, r11, r22, trace], axis=-1)
+  choice = xp.argmax(decision, axis=-1)  # First maximum on ties, like numpy.
 
   def at(i, j):
     return r[..., i, j]
 
   # Candidate quaternions, one per branch; each is (..., 4) in (x, y, z, w) order.
-  q0 = jnp.stack([1 - trace + 2 * r00, at(1, 0) + at(0, 1), at(2, 0) + at(0, 2), at(2, 1) - at(1, 2)], -1)
-  q1 = jnp.stack([at(0, 1) + at(1, 0), 1 - trace + 2 * r11, at(2, 1) + at(1, 2), at(0, 2) - at(2, 0)], -1)
-  q2 = jnp.stack([at(0, 2) + at(2, 0), at(1, 2) + at(2, 1), 1 - trace + 2 * r22, at(1, 0) - at(0, 1)], -1)
-  q3 = jnp.stack([at(2, 1) - at(1, 2), at(0, 2) - at(2, 0), at(1, 0) - at(0, 1), 1 + trace], -1)
-  candidates = jnp.stack([q0, q1, q2, q3], axis=-2)  # (..., 4 branches, 4)
-  q = jnp.take_along_axis(candidates, choice[..., None, None], axis=-2)[..., 0, :]
-  return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+  q0 = xp.stack([1 - trace + 2 * r00, at(1, 0) + at(0, 1), at(2, 0) + at(0, 2), at(2, 1) - at(1, 2)], -1)
+  q1 = xp.stack([at(0, 1) + at(1, 0), 1 - trace + 2 * r11, at(2, 1) + at(1, 2), at(0, 2) - at(2, 0)], -1)
+  q2 = xp.stack([at(0, 2) + at(2, 0), at(1, 2) + at(2, 1), 1 - trace + 2 * r22, at(1, 0) - at(0, 1)], -1)
+  q3 = xp.stack([at(2, 1) - at(1, 2), at(0, 2) - at(2, 0), at(1, 0) - at(0, 1), 1 + trace], -1)
+  candidates = xp.stack([q0, q1, q2, q3], axis=-2)  # (..., 4 branches, 4)
+  q = xp.take_along_axis(candidates, choice[..., None, None], axis=-2)[..., 0, :]
+  return q / xp.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def pose7(rotation: jax.Array, position_m: jax.Array) -> jax.Array:
-  """The 7-value pose `[qx, qy, qz, qw, px, py, pz]` from R (..., 3, 3) and the position in metres (..., 3)."""
-  position_m = jnp.asarray(position_m)
+  """The 7-value pose `[qx, qy, qz, qw, px, py, pz]` from R (..., 3, 3) and the position in metres (..., 3).
+
+  numpy in -> numpy float32 out (quaternion computed in float64); jax in -> jax out.
+  """
+  if isinstance(rotation, np.ndarray):
+    position_m = np.asarray(position_m, np.float64)
+    xp = np
+  else:
+    position_m = jnp.asarray(position_m)
+    xp = jnp
   if position_m.shape[-1:] != (3,):
     raise PoseError(f"position: expected shape (..., 3), got {position_m.shape}")
   q = matrix_to_quat(rotation)
-  return jnp.concatenate([q, position_m.astype(q.dtype)], axis=-1)
+  out = xp.concatenate([q, position_m.astype(q.dtype)], axis=-1)
+  return out.astype(np.float32) if xp is np else out
 
 
 def global_to_local(points: jax.Array, rotation: jax.Array, position: jax.Array) -> jax.Array:

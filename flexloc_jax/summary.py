@@ -4,8 +4,9 @@
   {'params': ..., 'trainable_params': ..., 'conditioning_params': ..., 'macs_per_sample': ..., ...}
 
 `macs_per_sample` = FLOPs / 2 of the compiled eval forward on ONE sample (all nodes and modalities present),
-as XLA's `cost_analysis()` counts them: a multiply-add is 2 FLOPs, so convolutions and matmuls count exactly;
-XLA also counts each elementwise op (bias add, norm, activation) as one FLOP, i.e. half a MAC here.
+as XLA's `cost_analysis()` counts them: a multiply-add is 2 FLOPs; a convolution counts only the taps that
+fall inside the input (zero padding is not multiplied, unlike layer-wise counters such as thop); each
+elementwise op (bias add, norm, activation) counts as one FLOP, i.e. half a MAC here.
 """
 from __future__ import annotations
 

@@ -20,7 +20,7 @@ from flexloc_jax.nn.layers import BatchNorm, Linear, layer_norm
 from flexloc_jax.nn.transformer import TransformerEncoder
 
 # torchvision's conv init: kaiming_normal_(mode='fan_out', nonlinearity='relu').
-_conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+_conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")  # jax: plain normal, like torch
 
 
 def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:

@@ -1,0 +1,197 @@
+"""The FlexLoc model: parameter arithmetic, masking, per-sample conditioning, tracing, gradients, MACs."""
+import json
+import os
+import subprocess
+import sys
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from flexloc_jax import config as config_lib
+from flexloc_jax import models, summary
+from flexloc_jax.nn import heads
+
+VARIANTS = ("none", "condconv", "cln", "condconv+cln", "pose_token", "cross_attention")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _param_counts(conditioning, size="paper"):
+  cfg = config_lib.get_config(conditioning, size)
+  model = models.build_model(cfg)
+  params = jax.eval_shape(lambda: models.init_variables(model, jax.random.key(0), cfg, 1))["params"]
+  return models.count_params(params), models.count_params(params, models.is_conditioning)
+
+
+def test_paper_size_parameter_arithmetic():
+  early, early_cond = _param_counts("none")
+  condconv, condconv_cond = _param_counts("condconv")
+  cln, cln_cond = _param_counts("cln")
+  assert early_cond == 0
+  assert condconv_cond == 53_904 and condconv - early == 53_904
+  assert cln_cond == 3_572 and early - cln == 11_788
+  # Reference total 27,227,526 plus our head fix: a second hidden Linear(256, 256) (+65,792) and a cov head
+  # of 3 outputs instead of 4 (-257).
+  assert early == 27_227_526 + 65_792 - 257
+
+
+def _random_batch(cfg, b=2, seed=0):
+  rng = np.random.default_rng(seed)
+  inputs, pose, mask = models.dummy_inputs(cfg, b)
+  inputs = {k: jnp.asarray(rng.uniform(0, 255, v.shape).astype(np.uint8)) if k in ("camera", "depth")
+            else jnp.asarray(rng.normal(size=v.shape), jnp.float32) for k, v in inputs.items()}
+  pose = jnp.asarray(rng.normal(size=pose.shape), jnp.float32)
+  return inputs, pose, mask
+
+
+class _Lazy(dict):
+  """Builds each tiny variant (config, model, variables) on first use, once per module."""
+
+  def __missing__(self, cond):
+    cfg = config_lib.get_config(cond, "tiny")
+    model = models.build_model(cfg)
+    self[cond] = (cfg, model, models.init_variables(model, jax.random.key(0), cfg))
+    return self[cond]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+  return _Lazy()
+
+
+@pytest.mark.parametrize("cond", VARIANTS)
+def test_outputs_are_valid_gaussians(tiny, cond):
+  cfg, model, variables = tiny[cond]
+  inputs, pose, mask = _random_batch(cfg)
+  mean, cov = model.apply(variables, inputs, pose, mask, train=False)
+  assert mean.shape == (2, 2) and cov.shape == (2, 2, 2)
+  assert np.all(np.abs(mean) < cfg.model.mean_scale_cm)
+  np.testing.assert_allclose(cov, np.swapaxes(cov, -1, -2), atol=1e-5)
+  assert np.all(np.linalg.eigvalsh(np.asarray(cov)) >= 1.0 - 1e-4)  # L L^T + I
+
+
+@pytest.mark.parametrize("cond", ["none", "condconv", "cln"])
+@pytest.mark.parametrize("train", [False, True])
+def test_masked_inputs_do_not_change_the_output(tiny, cond, train):
+  cfg, model, variables = tiny[cond]
+  inputs, pose, mask = _random_batch(cfg, b=3)
+  mask = np.array(mask)
+  mask[:, :, 0] = False          # camera dropped for every node
+  mask[1, 2, 2] = False          # audio missing on node 3 of sample 1
+  mask = jnp.asarray(mask)
+  changed = dict(inputs)
+  changed["camera"] = jnp.full_like(inputs["camera"], 7)
+  audio = np.array(inputs["audio"])
+  audio[1, 2] = np.nan           # a missing sensor may hold garbage, even NaN
+  changed["audio"] = jnp.asarray(audio)
+
+  def run(x):
+    out, _ = model.apply(variables, x, pose, mask, train=train, rngs={"dropout": jax.random.key(5)},
+                         mutable=["batch_stats"])
+    return out
+
+  (m1, c1), (m2, c2) = run(inputs), run(changed)
+  assert np.all(np.isfinite(m2)) and np.all(np.isfinite(c2))
+  np.testing.assert_allclose(m1, m2, atol=1e-5)
+  np.testing.assert_allclose(c1, c2, atol=1e-4)
+
+
+@pytest.mark.parametrize("cond", ["condconv", "cln", "condconv+cln", "pose_token", "cross_attention"])
+def test_conditioning_is_per_sample(tiny, cond):
+  cfg, model, variables = tiny[cond]
+  inputs, pose, mask = _random_batch(cfg, b=1)
+  inputs = {k: jnp.concatenate([v] * 3) for k, v in inputs.items()}    # three identical samples
+  pose2 = jnp.concatenate([pose, pose + 0.5, pose])                     # sample 1 has another pose
+  mask = jnp.concatenate([mask] * 3)
+  mean, cov = model.apply(variables, inputs, pose2, mask, train=False)
+  assert not np.allclose(mean[0], mean[1], atol=1e-4)
+  np.testing.assert_array_equal(mean[0], mean[2])
+  np.testing.assert_array_equal(cov[0], cov[2])
+
+
+def test_unconditioned_model_ignores_pose(tiny):
+  cfg, model, variables = tiny["none"]
+  inputs, pose, mask = _random_batch(cfg)
+  m1, _ = model.apply(variables, inputs, pose, mask, train=False)
+  m2, _ = model.apply(variables, inputs, pose + 1.0, mask, train=False)
+  np.testing.assert_allclose(m1, m2, atol=1e-6)
+
+
+def test_forward_compiles_once(tiny):
+  cfg, model, variables = tiny["condconv"]
+
+  @jax.jit
+  @chex.assert_max_traces(n=1)
+  def forward(v, inputs, pose, mask):
+    return model.apply(v, inputs, pose, mask, train=False)
+
+  for seed in range(3):
+    inputs, pose, mask = _random_batch(cfg, seed=seed)
+    mask = jnp.asarray(np.random.default_rng(seed).random(mask.shape) > 0.3)
+    forward(variables, inputs, pose, mask)
+
+
+@pytest.mark.parametrize("cond", ["none", "condconv", "cln",
+                                  pytest.param("condconv+cln", marks=pytest.mark.slow),
+                                  pytest.param("pose_token", marks=pytest.mark.slow),
+                                  pytest.param("cross_attention", marks=pytest.mark.slow)])
+def test_gradients_are_finite(tiny, cond):
+  cfg, model, variables = tiny[cond]
+  inputs, pose, mask = _random_batch(cfg)
+  target = jnp.array([[10.0, -20.0], [50.0, 30.0]])
+
+  def loss(params):
+    (mean, cov), _ = model.apply({**variables, "params": params}, inputs, pose, mask, train=True,
+                                 rngs={"dropout": jax.random.key(1)}, mutable=["batch_stats"])
+    return jnp.mean(heads.gaussian_nll(mean, cov, target) + 0.05 * heads.squared_error(mean, target))
+
+  grads = jax.jit(jax.grad(loss))(variables["params"])
+  leaves = jax.tree.leaves(grads)
+  assert all(np.all(np.isfinite(g)) for g in leaves)
+  assert sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0
+
+
+def test_gaussian_nll_matches_closed_form():
+  from scipy.stats import multivariate_normal
+  rng = np.random.default_rng(0)
+  a = rng.normal(size=(4, 2, 2))
+  cov = a @ np.swapaxes(a, -1, -2) + np.eye(2)
+  mean, target = rng.normal(size=(4, 2)), rng.normal(size=(4, 2))
+  ref = [-multivariate_normal(mean[i], cov[i]).logpdf(target[i]) for i in range(4)]
+  np.testing.assert_allclose(heads.gaussian_nll(mean, cov, target), ref, rtol=1e-5)
+
+
+def test_macs_match_hand_count_on_small_conv_dense_model():
+  class Small(nn.Module):
+    @nn.compact
+    def __call__(self, x):                                          # x (1, 12, 10, 3)
+      x = nn.Conv(8, (3, 3), padding="SAME", use_bias=False)(x)      # 12*10*8 outputs x 27 MACs
+      x = nn.Conv(4, (1, 1), strides=(2, 2), use_bias=False)(x)      # 6*5*4 outputs x 8 MACs
+      return nn.Dense(5, use_bias=False)(x.reshape(1, -1))          # 120 x 5 MACs
+
+  x = jnp.ones((1, 12, 10, 3))
+  params = Small().init(jax.random.key(0), x)
+  flops = summary.compiled_flops(lambda p, x: Small().apply(p, x), params, x)
+  # XLA counts only taps that fall inside the input (zero padding is not multiplied): for a 3-tap 'same'
+  # axis of length n that is 3n - 2 (row, tap) pairs. So conv1 = (3*12-2) * (3*10-2) * 3 in * 8 out.
+  conv1 = (3 * 12 - 2) * (3 * 10 - 2) * 3 * 8
+  hand = conv1 + 6 * 5 * 4 * 8 + 120 * 5
+  assert flops / 2 == hand
+
+
+def test_summary_binary_prints_json():
+  env = dict(os.environ, PYTHONPATH=ROOT)
+  out = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "summary"),
+                        f"--config={os.path.join(ROOT, 'configs', 'condconv.py')}:tiny"],
+                       capture_output=True, text=True, env=env, check=True)
+  s = json.loads(out.stdout.strip().splitlines()[-1])
+  assert s["conditioning_params"] == 53_904
+  assert s["params"] > s["conditioning_params"] > 0 and s["macs_per_sample"] > 0
+  bad = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "summary"),
+                        f"--config={os.path.join(ROOT, 'configs', 'condconv.py')}:tiny", "--config.nope=1"],
+                       capture_output=True, text=True, env=env)
+  assert bad.returncode != 0 and "unknown config key nope" in bad.stderr
+  assert len(bad.stderr.strip().splitlines()) == 1
