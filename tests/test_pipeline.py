@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 
 import cv2
 import h5py
@@ -160,6 +161,26 @@ def test_failed_build_leaves_nothing(raw_split, data_config, tmp_path, monkeypat
   assert os.listdir(cache_root) == []  # Neither a cache dir nor a temp dir.
   monkeypatch.setattr(gdtm, "iter_frames", real_iter)
   assert len(pipeline.open_split(split_dir, data_config, cache_root=cache_root, progress=False)) == 12
+
+
+def test_failure_in_preprocessing_stops_reader_thread(raw_split, data_config, tmp_path, monkeypatch):
+  """An exception on the consumer side (not in the reader) also cleans up and stops the reader thread."""
+  split_dir, _ = raw_split
+  real = pipeline.stretch_resize
+  calls = []
+
+  def failing(*args):
+    calls.append(1)
+    if len(calls) == 20:
+      raise KeyboardInterrupt
+    return real(*args)
+
+  monkeypatch.setattr(pipeline, "stretch_resize", failing)
+  cache_root = tmp_path / "cache"
+  with pytest.raises(KeyboardInterrupt):
+    pipeline.open_split(split_dir, data_config, cache_root=cache_root, progress=False)
+  assert os.listdir(cache_root) == []
+  assert not [t for t in threading.enumerate() if t.name == "gdtm-reader"]
 
 
 def test_stale_temp_dir_of_dead_process_is_removed(raw_split, data_config, tmp_path):

@@ -408,10 +408,17 @@ def _open_h5(path: str) -> h5py.File:
     raise GdtmFormatError(f"{path}: missing file (a GDTM split needs {MOCAP_FILE} and node_N/"
                           f"{{{','.join(FILE_STEMS)}}}.hdf5)")
   try:
-    return h5py.File(path, "r")
+    f = h5py.File(path, "r")
   except OSError as e:
     reason = str(e).splitlines()[0] if str(e) else type(e).__name__
     raise GdtmFormatError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {reason}") from None
+  # HDF5's metadata cache grows to 32 MB per file as a pass visits ~0.25 MB of group metadata per frame
+  # over 13 files, i.e. reader memory would grow with the split for hundreds of MB. We visit each group
+  # once in order, so a 1 MB cache loses nothing (measured: faster, and RSS stays flat).
+  mdc = f.id.get_mdc_config()
+  mdc.set_initial_size, mdc.initial_size, mdc.min_size, mdc.max_size = True, 512 << 10, 128 << 10, 1 << 20
+  f.id.set_mdc_config(mdc)
+  return f
 
 
 def _parse_keys(keys, path: str) -> np.ndarray:
@@ -541,21 +548,29 @@ class _MocapParser:
 
 
 def _read_raw(f: h5py.File, path: str, ts: int, node: int, key: str):
-  """The raw array of /<ts>/node_N/<key>, or None where this timestamp has no such dataset."""
-  grp = f.get(f"{ts}/node_{node}")
-  if grp is None:
-    return None
-  if not isinstance(grp, h5py.Group):
-    raise GdtmFormatError(f"{path} /{ts}/node_{node}: expected a group, found a dataset")
-  ds = grp.get(key)
-  if ds is None:
-    return None
-  if not isinstance(ds, h5py.Dataset):
-    raise GdtmFormatError(f"{path} /{ts}/node_{node}/{key}: expected a dataset, found a group")
+  """The raw array of /<ts>/node_N/<key>, or None where this timestamp has no such dataset.
+
+  Low-level h5py (one h5o.open + one read into a fresh array): the high-level Group/Dataset path costs
+  ~3x more per call, and a pass reads 12 datasets per frame.
+  """
+  name = f"{ts}/node_{node}/{key}"
   try:
-    return ds[()]
+    oid = h5py.h5o.open(f.id, name.encode())
+  except KeyError:  # Missing group or dataset at this timestamp: the stream holds its last value.
+    return None
+  try:
+    if not isinstance(oid, h5py.h5d.DatasetID):
+      raise GdtmFormatError(f"{path} /{name}: expected a dataset, found a {type(oid).__name__[:-2].lower()}")
+    dtype = oid.dtype
+    if dtype.kind not in "uifb" or dtype.fields is not None:
+      return h5py.Dataset(oid)[()]  # Unusual types: let h5py convert; _decode then rejects them.
+    out = np.empty(oid.shape, dtype)
+    oid.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
+    return out
   except OSError as e:  # A chunk that fails to inflate, a truncated file, ...
-    raise GdtmFormatError(f"{path} /{ts}/node_{node}/{key}: unreadable dataset: {str(e).splitlines()[0]}") from None
+    raise GdtmFormatError(f"{path} /{name}: unreadable dataset: {str(e).splitlines()[0]}") from None
+  finally:
+    oid.close()
 
 
 def _decode(modality: str, raw, where: str, audio_len: int, radar_hw: tuple) -> np.ndarray:

@@ -21,9 +21,11 @@ import hashlib
 import json
 import mmap
 import os
+import queue
 import re
 import shutil
 import sys
+import threading
 import time
 import uuid
 from typing import Iterator, Sequence
@@ -41,7 +43,6 @@ VIEWS_FILE = "views.json"
 CHUNK_FRAMES = 64                 # Frames preprocessed per write; bounds build memory.
 VIEW_ROT_TOL = 1e-4               # Two frames share a view when their node poses agree within these.
 VIEW_POS_TOL_CM = 0.01
-_RELEASE_BYTES = 64 << 20         # Drop mapped cache pages from our RSS after this many bytes are gathered.
 _TMP_RE = re.compile(r"^\..+\.tmp-(\d+)-[0-9a-f]+$")
 
 
@@ -199,6 +200,62 @@ class _ViewGrouper:
 # ---------------------------------------------------------------------------------------------- building
 
 
+class _WorkerError:
+  def __init__(self, exc: BaseException):
+    self.exc = exc
+
+
+_DONE = object()
+
+
+def _in_background(make_iterator, maxsize: int = 8):
+  """Runs `make_iterator()` in a thread, yielding its items here (bounded queue, so memory stays flat).
+
+  The reader's JPEG decoding (cv2 releases the GIL) then overlaps with the resizing and writing done in
+  the caller. An exception in the worker is re-raised here; closing this generator (or an exception or
+  KeyboardInterrupt here) stops the worker and closes its iterator, so its files are closed too.
+  """
+  q = queue.Queue(maxsize)
+  stop = threading.Event()
+
+  def put(item) -> bool:
+    while not stop.is_set():
+      try:
+        q.put(item, timeout=0.1)
+        return True
+      except queue.Full:
+        pass
+    return False
+
+  def work() -> None:
+    it = None
+    try:
+      it = make_iterator()
+      for item in it:
+        if not put(item):
+          return
+      put(_DONE)
+    except BaseException as e:  # Handed to the consumer, which re-raises it.
+      put(_WorkerError(e))
+    finally:
+      if it is not None and hasattr(it, "close"):
+        it.close()
+
+  worker = threading.Thread(target=work, name="gdtm-reader", daemon=True)
+  worker.start()
+  try:
+    while True:
+      item = q.get()
+      if item is _DONE:
+        return
+      if isinstance(item, _WorkerError):
+        raise item.exc
+      yield item
+  finally:
+    stop.set()
+    worker.join()
+
+
 class _NpyWriter:
   """Writes a .npy of known shape sequentially, chunk by chunk (no memmap, so build RSS stays flat)."""
 
@@ -310,6 +367,7 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
   tmp_dir = os.path.join(cache_root, f".{final_name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
   os.makedirs(tmp_dir)
   writers = {}
+  frames = None
   try:
     specs = _array_specs(pre, num_frames)
     writers = {name: _NpyWriter(os.path.join(tmp_dir, name + ".npy"), dt, shape) for name, (dt, shape) in specs.items()}
@@ -328,7 +386,9 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
         w.write(chunk[name][:rows])
 
     row = 0
-    for fr in gdtm.iter_frames(info, audio_len=pre["audio_len"], radar_hw=tuple(pre["radar_hw"])):
+    frames = _in_background(lambda: gdtm.iter_frames(info, audio_len=pre["audio_len"],
+                                                     radar_hw=tuple(pre["radar_hw"])))
+    for fr in frames:
       for j, n in enumerate(node_ids):
         for k, m in enumerate(modalities):
           x = fr.sensors.get((m, n))
@@ -389,6 +449,8 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
       shutil.rmtree(tmp_dir, ignore_errors=True)  # Another process finished the same cache first; use it.
     gdtm._fsync_dir(cache_root)
   except BaseException:  # Including KeyboardInterrupt: leave no half cache behind.
+    if frames is not None:
+      frames.close()  # Stops the reader thread and closes the HDF5 files.
     for w in writers.values():
       w.discard()
     shutil.rmtree(tmp_dir, ignore_errors=True)
@@ -412,7 +474,6 @@ class CachedSplit:
         raise ValueError(f"{cache_dir}/{name}.npy: expected {spec['dtype']} {spec['shape']}, got {a.dtype.str} "
                          f"{list(a.shape)}; delete the cache directory to rebuild it")
       self.arrays[name] = a
-    self._gathered = 0
 
   def __len__(self) -> int:
     return int(self.meta["num_frames"])
@@ -437,18 +498,17 @@ class CachedSplit:
       raise IndexError(f"{self.cache_dir}: frame indices must be in [0, {len(self)}), got {idx.min()}..{idx.max()}")
     batch = {name: np.array(a[idx]) for name, a in self.arrays.items()}  # Copies out of the mapping.
     batch["valid"] = np.ones(idx.shape, np.bool_)
-    self._gathered += sum(v.nbytes for v in batch.values())
-    if self._gathered >= _RELEASE_BYTES:
-      self.release_pages()
+    self.release_pages()
     return batch
 
   def release_pages(self) -> None:
     """Unmaps the touched cache pages from this process (they stay in the OS page cache).
 
-    Without this, a full pass over a memory-mapped cache keeps every page resident in our RSS, so peak
-    memory would grow with the dataset size.
+    Without this, a pass over a memory-mapped cache keeps every touched page resident in our RSS, so
+    peak memory would grow with the dataset size. `get` calls it every time: with large page-cache folios
+    (Linux 6.x) a random gather maps ~15x the bytes it copies (measured: 2 MB copied -> 27 MB of RSS),
+    and a release costs ~0.1 ms.
     """
-    self._gathered = 0
     for a in self.arrays.values():
       m = getattr(a, "_mmap", None)
       if m is not None and hasattr(m, "madvise"):
