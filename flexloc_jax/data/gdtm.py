@@ -196,10 +196,10 @@ class SplitWriter:
   def _file(self, stem: str, node: int) -> h5py.File:
     if self._closed:
       raise ValueError(f"{self.split_dir}: SplitWriter is closed")
-    try:
-      return self._files[(stem, int(node))]
-    except KeyError:
-      raise ValueError(f"node {node!r}: not one of this writer's node_ids {self.node_ids}") from None
+    f = self._files.get((stem, node)) if isinstance(node, (int, np.integer)) else None
+    if f is None:
+      raise ValueError(f"node {node!r}: not one of this writer's node_ids {self.node_ids}")
+    return f
 
   def _put(self, f: h5py.File, path: str, data: np.ndarray, gzip: bool = False) -> h5py.h5d.DatasetID:
     """Creates and writes one array dataset at `path` through h5py's low-level API.
@@ -262,11 +262,13 @@ class SplitWriter:
   def write_zed(self, ts_ms: int, node: int, bgr_uint8_hwc) -> None:
     """Writes `/<ts>/node_N/zed_camera_left`: the JPEG bytes (1-D uint8) of a BGR image (real: 270x480)."""
     f = self._file("zed", node)
+    node = int(node)
     self._write_jpeg(f, ts_ms, node, "zed_camera_left", bgr_uint8_hwc)
 
   def write_realsense_depth(self, ts_ms: int, node: int, bgr_uint8_hwc) -> None:
     """Writes `/<ts>/node_N/realsense_camera_depth`: JPEG of the colour-mapped depth frame (real: 120x160x3)."""
     f = self._file("realsense", node)
+    node = int(node)
     self._write_jpeg(f, ts_ms, node, "realsense_camera_depth", bgr_uint8_hwc)
 
   def _write_jpeg(self, f, ts_ms, node, key, image) -> None:
@@ -281,6 +283,7 @@ class SplitWriter:
   def write_respeaker(self, ts_ms: int, node: int, wave_float32_n_by_6, direction: int = 0) -> None:
     """Writes `/<ts>/node_N/mic_waveform`: float32 (n <= 1056, 6) in [-1, 1], with the int attr `direction`."""
     f = self._file("respeaker", node)
+    node = int(node)
     ts = _check_timestamp(ts_ms, f"node_{node}/respeaker.hdf5 mic_waveform")
     w = np.asarray(wave_float32_n_by_6)
     if w.dtype != np.float32 or w.ndim != 2 or w.shape[1] != AUDIO_COLUMNS or not 1 <= w.shape[0] <= AUDIO_LEN:
@@ -292,6 +295,7 @@ class SplitWriter:
   def write_mmwave(self, ts_ms: int, node: int, range_doppler_float32) -> None:
     """Writes `/<ts>/node_N/range_doppler`: float32 (256, 16), gzip, raw TI heatmap units (about 4000)."""
     f = self._file("mmwave", node)
+    node = int(node)
     ts = _check_timestamp(ts_ms, f"node_{node}/mmwave.hdf5 range_doppler")
     x = np.asarray(range_doppler_float32)
     if x.dtype != np.float32 or x.shape != RADAR_HW:

@@ -461,19 +461,29 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
 
 
 class CachedSplit:
-  """A preprocessed split: memory-mapped fixed-shape arrays, gathered into batch dicts by `get`."""
+  """A preprocessed split: fixed-shape .npy arrays on disk, gathered into batch dicts by `get`.
+
+  `arrays` holds every cached array opened with np.load(mmap_mode='r') (for inspection and random
+  access). `get` does not read through those mappings but with positional reads (os.preadv) into the
+  output batch: on Linux 6.x the page cache uses large folios, and a random gather through a mapping
+  maps whole folios into our RSS (measured: 2 MB copied -> 27 MB of RSS, growing with the file size),
+  so peak memory would grow with the dataset. With preadv only the batch itself is resident.
+  """
 
   def __init__(self, cache_dir: str):
     self.cache_dir = cache_dir
     with open(os.path.join(cache_dir, META_FILE)) as fh:
       self.meta = json.load(fh)
     self.arrays = {}
+    self._fds = {}
     for name, spec in self.meta["arrays"].items():
-      a = np.load(os.path.join(cache_dir, name + ".npy"), mmap_mode="r")
-      if a.dtype.str != spec["dtype"] or list(a.shape) != spec["shape"]:
-        raise ValueError(f"{cache_dir}/{name}.npy: expected {spec['dtype']} {spec['shape']}, got {a.dtype.str} "
+      path = os.path.join(cache_dir, name + ".npy")
+      a = np.load(path, mmap_mode="r")
+      if a.dtype.str != spec["dtype"] or list(a.shape) != spec["shape"] or not a.flags.c_contiguous:
+        raise ValueError(f"{path}: expected {spec['dtype']} {spec['shape']}, got {a.dtype.str} "
                          f"{list(a.shape)}; delete the cache directory to rebuild it")
       self.arrays[name] = a
+      self._fds[name] = os.open(path, os.O_RDONLY)
 
   def __len__(self) -> int:
     return int(self.meta["num_frames"])
@@ -496,23 +506,47 @@ class CachedSplit:
     idx = np.asarray(indices, dtype=np.int64).reshape(-1)
     if idx.size and (idx.min() < 0 or idx.max() >= len(self)):
       raise IndexError(f"{self.cache_dir}: frame indices must be in [0, {len(self)}), got {idx.min()}..{idx.max()}")
-    batch = {name: np.array(a[idx]) for name, a in self.arrays.items()}  # Copies out of the mapping.
+    # Runs of consecutive indices (an eval pass is one run) are read with one call per array.
+    breaks = np.flatnonzero(np.diff(idx) != 1) + 1
+    run_start = np.concatenate([[0], breaks]).astype(np.int64)     # Position in the batch.
+    run_len = np.diff(np.concatenate([run_start, [idx.size]])).tolist()
+    run_frame = idx[run_start].tolist() if idx.size else []       # First frame of each run.
+    run_start = run_start.tolist()
+    batch = {}
+    for name, a in self.arrays.items():
+      out = np.empty((idx.size,) + a.shape[1:], a.dtype)  # (B, ...)
+      row_bytes = out.nbytes // idx.size if idx.size else 0
+      buf = memoryview(out.reshape(-1).view(np.uint8))
+      fd, base = self._fds[name], a.offset
+      for pos, n, frame in zip(run_start, run_len, run_frame):
+        view, offset = buf[pos * row_bytes:(pos + n) * row_bytes], base + frame * row_bytes
+        while view.nbytes:  # A regular file returns short reads only at EOF (or past ~2 GB per call).
+          got = os.preadv(fd, [view], offset)
+          if got == 0:
+            raise ValueError(f"{self.cache_dir}/{name}.npy: file ends early; the cache is truncated, delete it")
+          view, offset = view[got:], offset + got
+      batch[name] = out
     batch["valid"] = np.ones(idx.shape, np.bool_)
-    self.release_pages()
     return batch
 
   def release_pages(self) -> None:
-    """Unmaps the touched cache pages from this process (they stay in the OS page cache).
-
-    Without this, a pass over a memory-mapped cache keeps every touched page resident in our RSS, so
-    peak memory would grow with the dataset size. `get` calls it every time: with large page-cache folios
-    (Linux 6.x) a random gather maps ~15x the bytes it copies (measured: 2 MB copied -> 27 MB of RSS),
-    and a release costs ~0.1 ms.
-    """
+    """Unmaps cache pages touched through `arrays` from this process (they stay in the OS page cache)."""
     for a in self.arrays.values():
       m = getattr(a, "_mmap", None)
-      if m is not None and hasattr(m, "madvise"):
+      if m is not None:
         m.madvise(mmap.MADV_DONTNEED)
+
+  def close(self) -> None:
+    """Closes the file descriptors used by `get` (the `arrays` mappings close when collected)."""
+    for fd in self._fds.values():
+      os.close(fd)
+    self._fds = {}
+
+  def __del__(self):
+    try:
+      self.close()
+    except Exception:  # Interpreter shutdown.
+      pass
 
 
 def open_split(split_dir, data_config, cache_root=None, *, progress: bool = True) -> CachedSplit:
