@@ -134,6 +134,18 @@ class CameraModel:
     u, v = np.broadcast_arrays(np.asarray(u, np.float64), np.asarray(v, np.float64))
     return np.stack([-(u - cu) / f, -(v - cv) / f, np.ones_like(u)], axis=-1)
 
+  def world_grid_rays(self, pose: "NodePose", v0: int, v1: int, u0: int, u1: int, ss: int = 1) -> np.ndarray:
+    """World rays (h*ss, w*ss, 3) of `grid_rays` for a camera with this pose: R^T d as a broadcast sum
+    of the three rows of R (cheaper per frame than building local rays and multiplying)."""
+    cu, cv = self.centre
+    f = self.focal
+    su = u0 + (np.arange((u1 - u0) * ss) + 0.5) / ss - 0.5
+    sv = v0 + (np.arange((v1 - v0) * ss) + 0.5) / ss - 0.5
+    r = pose.rotation
+    across = np.multiply.outer(-(su - cu) / f, r[0]) + r[2]  # (w*ss, 3)
+    down = np.multiply.outer(-(sv - cv) / f, r[1])           # (h*ss, 3)
+    return down[:, None, :] + across[None, :, :]
+
   def grid_rays(self, v0: int, v1: int, u0: int, u1: int, ss: int = 1) -> np.ndarray:
     """Local rays (h*ss, w*ss, 3) through the ss x ss sub-pixel centres of pixels [v0:v1, u0:u1]."""
     su = u0 + (np.arange((u1 - u0) * ss) + 0.5) / ss - 0.5
@@ -190,19 +202,16 @@ def car_box_hit(origin, dirs, car_xz, heading):
   centre = np.array([car_xz[0], CAR_CENTRE_HEIGHT, car_xz[1]])
   o = axes @ (np.asarray(origin, np.float64) - centre)  # (3,)
   d = np.asarray(dirs, np.float64) @ axes.T  # (..., 3)
+  d = np.where(d == 0.0, 1e-12, d)  # A ray exactly parallel to a slab: no 0 * inf = NaN below.
   half = (CAR_SIZE[1] / 2, CAR_SIZE[2] / 2, CAR_SIZE[0] / 2)
   # Per axis (columns, not reductions over a length-3 axis: this runs per frame and numpy is slow there).
   t_lo, t_hi = [], []
-  with np.errstate(divide="ignore", invalid="ignore"):
-    for k in range(3):
-      inv = 1.0 / d[..., k]
-      a = (-half[k] - o[k]) * inv
-      b = (half[k] - o[k]) * inv
-      lo, hi = np.minimum(a, b), np.maximum(a, b)
-      # A ray parallel to a slab: inside it -> (-inf, inf) (NaN from 0 * inf), outside -> empty.
-      inside = abs(o[k]) <= half[k]
-      t_lo.append(np.where(np.isnan(lo), -np.inf if inside else np.inf, lo))
-      t_hi.append(np.where(np.isnan(hi), np.inf if inside else -np.inf, hi))
+  for k in range(3):
+    inv = 1.0 / d[..., k]
+    a = (-half[k] - o[k]) * inv
+    b = (half[k] - o[k]) * inv
+    t_lo.append(np.minimum(a, b))
+    t_hi.append(np.maximum(a, b))
   t_near = np.maximum(np.maximum(t_lo[0], t_lo[1]), t_lo[2])
   t_far = np.minimum(np.minimum(t_hi[0], t_hi[1]), t_hi[2])
   face = np.where(t_lo[1] == t_near, 1, np.where(t_lo[2] == t_near, 2, 0))
@@ -353,18 +362,25 @@ def shade_car(face, local, colour_bgr, d_car):
 
 
 # ------------------------------------------------------------------------------------- the renderer
+def _car_corner_offsets(margin: float) -> np.ndarray:
+  """(12, 3) corner offsets in car coordinates (along heading, up, lateral): 8 box corners + 4 shadow."""
+  hl, hw, hh = CAR_SIZE[0] / 2, CAR_SIZE[1] / 2, CAR_SIZE[2]
+  m = 0.06 + margin
+  box = [(sa * hl, y, sb * hw) for sa in (-1, 1) for sb in (-1, 1) for y in (0.0, hh)]
+  shadow = [(sa * (hl + m), 0.0, sb * (hw + m)) for sa in (-1, 1) for sb in (-1, 1)]
+  return np.array(box + shadow)
+
+
+_CAR_CORNERS = _car_corner_offsets(0.0)
+
+
 def car_points(car_xz, heading, margin: float = 0.0):
   """World corners (12, 3) bounding the car box (8) and its shadow footprint on the floor (4)."""
   ch, sh = math.cos(heading), math.sin(heading)
-  fwd = np.array([sh, 0.0, ch])
-  lat = np.array([ch, 0.0, -sh])
-  c = np.array([car_xz[0], 0.0, car_xz[1]])
-  hl, hw, hh = CAR_SIZE[0] / 2, CAR_SIZE[1] / 2, CAR_SIZE[2]
-  pts = [c + sa * hl * fwd + sb * hw * lat + np.array([0, y, 0])
-         for sa in (-1, 1) for sb in (-1, 1) for y in (0.0, hh)]
-  m = 0.06 + margin
-  pts += [c + sa * (hl + m) * fwd + sb * (hw + m) * lat for sa in (-1, 1) for sb in (-1, 1)]
-  return np.array(pts)
+  off = _CAR_CORNERS if margin == 0.0 else _car_corner_offsets(margin)
+  # Columns of the car->world map: forward (sin, 0, cos), up, lateral (cos, 0, -sin).
+  basis = np.array([[sh, 0.0, ch], [0.0, 1.0, 0.0], [ch, 0.0, -sh]])
+  return off @ basis + np.array([car_xz[0], 0.0, car_xz[1]])
 
 
 @dataclasses.dataclass
@@ -399,8 +415,11 @@ class NodeRenderer:
     colour = shade_room(pose.position, rays, t, surface)
     colour *= self._vignette(h * self.ss, w * self.ss)[..., None] * EXPOSURE[lighting] * 255.0
     self._bg_fine = colour.astype(np.float32)                     # (h*ss, w*ss, 3) BGR 0..255
-    self._bg_fine_floor = (surface == FLOOR)
-    self._bg_fine_t = t.astype(np.float32)
+    # Floor hit points (x, z) per fine pixel for the car's contact shadow; far away where no floor is seen.
+    hit = pose.position + t[..., None] * rays
+    floor = surface == FLOOR
+    self._bg_fine_floor_x = np.where(floor, hit[..., 0], 1e3).astype(np.float32)
+    self._bg_fine_floor_z = np.where(floor, hit[..., 2], 1e3).astype(np.float32)
     self.background = self._downsample(self._bg_fine)             # (h, w, 3) float32
     self._background_i16 = np.clip(np.rint(self.background), 0, 255).astype(np.int16)
     drays = pose.to_world_dirs(depth.grid_rays(0, depth.height, 0, depth.width))
@@ -419,6 +438,8 @@ class NodeRenderer:
     s = self.ss
     if s == 1:
       return fine
+    if s == 2:  # Per frame on small regions: four strided adds beat a reshape-mean.
+      return (fine[0::2, 0::2] + fine[1::2, 0::2] + fine[0::2, 1::2] + fine[1::2, 1::2]) * 0.25
     h, w = fine.shape[0] // s, fine.shape[1] // s
     return fine.reshape(h, s, w, s, -1).mean(axis=(1, 3))
 
@@ -442,19 +463,15 @@ class NodeRenderer:
     v0, v1, u0, u1 = box
     s = self.ss
     region = self._bg_fine[v0 * s:v1 * s, u0 * s:u1 * s].copy()
-    rays = self.pose.to_world_dirs(self.camera.grid_rays(v0, v1, u0, u1, s))
-    # Soft contact shadow on the floor under the car (ambient occlusion; the lights are overhead).
-    floor = self._bg_fine_floor[v0 * s:v1 * s, u0 * s:u1 * s]
-    if np.any(floor):
-      tt = self._bg_fine_t[v0 * s:v1 * s, u0 * s:u1 * s]
-      p = self.pose.position + tt[..., None] * rays
-      ch, sh = math.cos(car.heading), math.sin(car.heading)
-      dx, dz = p[..., 0] - car.xz[0], p[..., 2] - car.xz[1]
-      along = dx * sh + dz * ch
-      lat = dx * ch - dz * sh
-      out = np.hypot(np.maximum(np.abs(along) - CAR_SIZE[0] / 2, 0), np.maximum(np.abs(lat) - CAR_SIZE[1] / 2, 0))
-      dark = 1.0 - 0.55 * np.exp(-(out / 0.035) ** 2)
-      region = np.where(floor[..., None], region * dark[..., None].astype(np.float32), region)
+    rays = self.camera.world_grid_rays(self.pose, v0, v1, u0, u1, s)
+    # Soft contact shadow on the floor under the car (ambient occlusion; the lights are overhead). Pixels
+    # that do not see the floor have their hit point far away, so they stay unshaded.
+    ch, sh = math.cos(car.heading), math.sin(car.heading)
+    dx = self._bg_fine_floor_x[v0 * s:v1 * s, u0 * s:u1 * s] - np.float32(car.xz[0])
+    dz = self._bg_fine_floor_z[v0 * s:v1 * s, u0 * s:u1 * s] - np.float32(car.xz[1])
+    along = np.maximum(np.abs(dx * np.float32(sh) + dz * np.float32(ch)) - np.float32(CAR_SIZE[0] / 2), 0)
+    lat = np.maximum(np.abs(dx * np.float32(ch) - dz * np.float32(sh)) - np.float32(CAR_SIZE[1] / 2), 0)
+    region *= (1.0 - 0.55 * np.exp((along * along + lat * lat) * np.float32(-1 / 0.035 ** 2)))[..., None]
     hit, _, face, local = car_box_hit(self.pose.position, rays, car.xz, car.heading)
     if np.any(hit):
       col = shade_car(face[hit], local[hit], CAR_COLOURS_BGR[car.colour], None)
@@ -492,14 +509,13 @@ class NodeRenderer:
       box = self._bbox(self.depth, car)
       if box is not None:
         v0, v1, u0, u1 = box
-        rays = self.pose.to_world_dirs(self.depth.grid_rays(v0, v1, u0, u1))
+        rays = self.depth.world_grid_rays(self.pose, v0, v1, u0, u1)
         hit, t, _, _ = car_box_hit(self.pose.position, rays, car.xz, car.heading)
         sub = z[v0:v1, u0:u1]
         sub[hit] = t[hit]
     if rng is not None:
       # Noise grows with distance (ToF phase noise), plus a few mm of floor.
-      z = z * (1.0 + 0.006 * rng.standard_normal(z.shape, dtype=np.float32)) + 0.004 * rng.standard_normal(
-          z.shape, dtype=np.float32)
+      z = z + (0.006 * z + 0.004) * rng.standard_normal(z.shape, dtype=np.float32)
     return z
 
   def depth_image(self, car: CarState | None, rng: np.random.Generator | None = None) -> np.ndarray:

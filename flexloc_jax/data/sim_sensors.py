@@ -156,10 +156,11 @@ def mic_positions_local() -> np.ndarray:
 
 def _band_noise(rng: np.random.Generator, n: int, lo_hz: float, hi_hz: float) -> np.ndarray:
   """Unit-RMS noise of length n, band-limited to [lo, hi] Hz with a gentle 1/sqrt(f) tilt (FFT shaping)."""
-  spec = np.fft.rfft(rng.standard_normal(n))
-  f = np.fft.rfftfreq(n, 1.0 / AUDIO_RATE_HZ)
+  n_fft = 1 << max(int(n - 1).bit_length(), 4)  # A power of two: pocketfft is slow on large prime factors.
+  spec = np.fft.rfft(rng.standard_normal(n_fft))
+  f = np.fft.rfftfreq(n_fft, 1.0 / AUDIO_RATE_HZ)
   shape = ((f >= lo_hz) & (f <= hi_hz)) / np.sqrt(np.maximum(f, lo_hz) / lo_hz)
-  x = np.fft.irfft(spec * shape, n)
+  x = np.fft.irfft(spec * shape, n_fft)[:n]
   return x / max(float(np.sqrt(np.mean(x * x))), 1e-12)
 
 
@@ -173,20 +174,21 @@ class CarSound:
   def __init__(self, times_s, speed_mps, duration_s: float, rng: np.random.Generator):
     n = int(math.ceil((duration_s + _SOURCE_PAD_S) * AUDIO_RATE_HZ)) + 8
     t = np.arange(n) / AUDIO_RATE_HZ - _SOURCE_PAD_S
-    speed = np.interp(t, times_s, speed_mps)
-    f0 = MOTOR_BASE_HZ + MOTOR_HZ_PER_MPS * speed
+    speed = np.interp(t, times_s, speed_mps).astype(np.float32)
+    f0 = MOTOR_BASE_HZ + MOTOR_HZ_PER_MPS * speed.astype(np.float64)
     phase = 2 * np.pi * np.cumsum(f0) / AUDIO_RATE_HZ + rng.uniform(0, 2 * np.pi)
-    phase = np.mod(phase, 2 * np.pi)
+    phase = np.mod(phase, 2 * np.pi).astype(np.float32)  # float64 sum (long views), float32 from here on
     s1, c1 = np.sin(phase), np.cos(phase)
-    tone = np.zeros(n)
+    tone = np.zeros(n, np.float32)
     sh, ch, h_prev = s1, c1, 1
     for h, amp, ph in _MOTOR_HARMONICS:
       while h_prev < h:  # sin/cos of h*phase by the angle-addition recurrence (two transcendentals in all).
         sh, ch = sh * c1 + ch * s1, ch * c1 - sh * s1
         h_prev += 1
-      tone += amp * (sh * math.cos(ph) + ch * math.sin(ph))
-    tone *= (_TONE_AMPLITUDE[0] + _TONE_AMPLITUDE[1] * speed) / 1.2
-    noise = _band_noise(rng, n, 150.0, 5000.0) * (_NOISE_AMPLITUDE[0] + _NOISE_AMPLITUDE[1] * speed)
+      tone += np.float32(amp * math.cos(ph)) * sh + np.float32(amp * math.sin(ph)) * ch
+    tone *= (_TONE_AMPLITUDE[0] + _TONE_AMPLITUDE[1] * speed) / np.float32(1.2)
+    noise = _band_noise(rng, n, 150.0, 5000.0).astype(np.float32)
+    noise *= _NOISE_AMPLITUDE[0] + _NOISE_AMPLITUDE[1] * speed
     self.source = (tone + noise).astype(np.float32)
 
   def at(self, times_s) -> np.ndarray:
@@ -220,10 +222,16 @@ class MicArray:
     pydub chunks and clipped to [-1, 1].
     """
     t = t0_s + np.arange(n) / AUDIO_RATE_HZ
+    # Source-sample index of the reception times (float64: long views need the precision), then minus the
+    # flight time per mic; the geometry itself is float32 (0.1 mm is far below a sample, 21 mm).
+    base = (t + _SOURCE_PAD_S) * AUDIO_RATE_HZ
+    car = np.asarray(car_xyz, np.float32)
     out = np.empty((n, 4), np.float32)
     for m in range(4):
-      dist = np.sqrt(np.sum((car_xyz - self.mics_world[m]) ** 2, axis=-1))
-      out[:, m] = sound.at(t - dist / SPEED_OF_SOUND_MPS) / np.maximum(dist, 0.2)
+      mx, my, mz = (np.float32(c) for c in self.mics_world[m])
+      dist = np.sqrt((car[:, 0] - mx) ** 2 + (car[:, 1] - my) ** 2 + (car[:, 2] - mz) ** 2)
+      out[:, m] = cubic_interp(sound.source, base - dist * np.float32(AUDIO_RATE_HZ / SPEED_OF_SOUND_MPS))
+      out[:, m] /= np.maximum(dist, np.float32(0.2))
     out += (_ROOM_NOISE_RMS * self.rng.standard_normal((n, 4))).astype(np.float32)
     hum = _HUM_AMPLITUDE * (np.sin(2 * np.pi * 50 * t + self._hum_phase[0])
                             + 0.5 * np.sin(2 * np.pi * 100 * t + self._hum_phase[1]))

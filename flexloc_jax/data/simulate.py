@@ -577,14 +577,18 @@ def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool
 # ----------------------------------------------------------------------------------------- benchmark
 def benchmark(preset: str = "cpu", frames: int = 150, seed: int = 0) -> dict:
   """Renders and writes `frames` frames (all 3 nodes) of the first train view in one process; prints and
-  returns {"simulator.frames_per_s": ...} (3-node frames per second, including JPEG and HDF5 writing)."""
+  returns {"simulator.frames_per_s": ..., "simulator.frames_per_cpu_s": ...} (3-node frames per second of
+  wall / CPU time, including the per-view set-up, JPEG encoding and HDF5 writing)."""
+  from flexloc_jax.data import gdtm  # noqa: F401  (import once, outside the timing)
+
   view = dataclasses.replace(sample_views(preset, seed)[0], num_frames=int(frames))
   with tempfile.TemporaryDirectory() as d:
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     for nid in NODE_IDS:
       _run_job(_Job(os.path.join(d, f"node{nid}"), nid, (view,), preset, seed, nid == 1), lambda k: None)
-    wall = time.monotonic() - t0
-  out = {"simulator.frames_per_s": round(frames / wall, 2), "preset": preset, "frames": int(frames),
-         "processes": 1}
+    wall, cpu = time.monotonic() - t0, time.process_time() - c0
+  # Per CPU-second too: on a shared machine wall time depends on the neighbours, CPU time much less.
+  out = {"simulator.frames_per_s": round(frames / wall, 2), "simulator.frames_per_cpu_s": round(frames / cpu, 2),
+         "preset": preset, "frames": int(frames), "processes": 1}
   print(json.dumps(out))
   return out
