@@ -308,4 +308,5 @@ def test_bad_views_json(tmp_path, data_config):
     fh.write('{"views": [{"name": "a"}]}')
   with pytest.raises(ValueError, match="views.json"):
     pipeline.open_split(split_dir, data_config, progress=False)
-  assert [n for n in os.listdir(tmp_path / "data" / ".cache")] == []
+  cache_root = tmp_path / "data" / ".cache"  # Checked before the pass: nothing was built.
+  assert not os.path.exists(cache_root) or os.listdir(cache_root) == []

@@ -162,11 +162,14 @@ def _load_views_json(path: str, num_nodes: int) -> list:
                      f"'rotation'}}]}}]}} with node ids 0..{num_nodes - 1}: {type(e).__name__}: {e}") from None
 
 
-def _name_views(view_poses: list, split_dir: str, num_nodes: int) -> list:
-  """Names each distinct view pose from the parent's views.json (pose match), else `view<k>`."""
+def _known_views(split_dir: str, num_nodes: int) -> list:
+  """The views listed in the split's parent views.json (the simulator writes it), else []."""
   path = os.path.join(os.path.dirname(split_dir), VIEWS_FILE)
-  known = _load_views_json(path, num_nodes) if os.path.isfile(path) else []
-  split_name = os.path.basename(split_dir)
+  return _load_views_json(path, num_nodes) if os.path.isfile(path) else []
+
+
+def _name_views(view_poses: list, known: list, split_name: str) -> list:
+  """Names each distinct view pose after the matching views.json entry (pose within tolerance), else `view<k>`."""
   names = []
   for k, (rot, pos) in enumerate(view_poses):
     matches = [(name, split) for name, split, r, p in known
@@ -343,16 +346,14 @@ def _clean_stale_temp_dirs(cache_root: str) -> None:
     if not m:
       continue
     pid = int(m.group(1))
-    alive = pid != os.getpid()
-    if alive:
-      try:
-        os.kill(pid, 0)
-      except ProcessLookupError:
-        alive = False
-      except PermissionError:
-        pass  # Someone else's live process.
-    if not alive:
+    if pid == os.getpid():
+      continue  # Ours: a build running in another thread (a failed build of ours removes its own).
+    try:
+      os.kill(pid, 0)
+    except ProcessLookupError:
       shutil.rmtree(os.path.join(cache_root, name), ignore_errors=True)
+    except PermissionError:
+      pass  # Someone else's live process.
 
 
 def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress: bool) -> None:
@@ -361,6 +362,7 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
   modalities = tuple(pre["modalities"])
   info = gdtm.scan_split(split_dir, node_ids, modalities)
   num_frames, num_nodes = info.num_frames, len(node_ids)
+  known_views = _known_views(split_dir, num_nodes)  # Fail on a bad views.json before the long pass.
   cache_root, final_name = os.path.split(final_dir)
   os.makedirs(cache_root, exist_ok=True)
   _clean_stale_temp_dirs(cache_root)
@@ -429,7 +431,7 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
         "key": key,
         "num_frames": num_frames,
         "num_views": len(grouper.poses),
-        "view_names": _name_views(grouper.poses, split_dir, num_nodes),
+        "view_names": _name_views(grouper.poses, known_views, os.path.basename(split_dir)),
         "modalities": list(modalities),
         "car_filled_frames": int(filled_frames),
         "build_seconds": elapsed,
