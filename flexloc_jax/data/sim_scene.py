@@ -527,17 +527,17 @@ class NodeRenderer:
 
 @functools.lru_cache(maxsize=1)
 def _jet_lut() -> np.ndarray:
-  """(256, 3) uint8 BGR table of OpenCV's JET colour map (0 = dark blue ... 255 = dark red)."""
-  return cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(256, 1), cv2.COLORMAP_JET)[:, 0, :]
+  """(257, 3) uint8 BGR table: OpenCV's JET colour map (0 = dark blue ... 255 = dark red), then black."""
+  jet = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(256, 1), cv2.COLORMAP_JET)[:, 0, :]
+  return np.concatenate([jet, np.zeros((1, 3), np.uint8)])
 
 
 def colour_map_depth(z, rng: np.random.Generator | None = None) -> np.ndarray:
   """JET colour map of a z-depth image (metres) clipped to DEPTH_RANGE_M; out-of-range and strips black."""
   near, far = DEPTH_RANGE_M
-  valid = (z >= near) & (z <= far)
-  level = np.clip((z - near) * (255.0 / (far - near)), 0, 255).astype(np.uint8)
-  bgr = _jet_lut()[level]  # == cv2.applyColorMap(level, COLORMAP_JET), without rebuilding the table per call
-  bgr[~valid] = 0
+  # Invalid (out of range) pixels -> level 256, a black entry appended to the table.
+  level = np.where((z >= near) & (z <= far), np.clip((z - near) * (255.0 / (far - near)), 0, 255), 256)
+  bgr = np.take(_jet_lut(), level.astype(np.intp), axis=0)  # == applyColorMap(JET), table built once
   if rng is not None and rng.random() < 0.08:
     w = z.shape[1]
     for _ in range(int(rng.integers(1, 4))):

@@ -191,6 +191,13 @@ class CarSound:
     noise *= _NOISE_AMPLITUDE[0] + _NOISE_AMPLITUDE[1] * speed
     self.source = (tone + noise).astype(np.float32)
 
+  @classmethod
+  def from_source(cls, source: np.ndarray) -> "CarSound":
+    """A CarSound around already computed `source` samples (a cached copy of another's `.source`)."""
+    sound = cls.__new__(cls)
+    sound.source = np.asarray(source, np.float32)
+    return sound
+
   def at(self, times_s) -> np.ndarray:
     """The emitted signal at arbitrary (fractional) times, by Catmull-Rom cubic interpolation."""
     idx = (np.asarray(times_s, np.float64) + _SOURCE_PAD_S) * AUDIO_RATE_HZ

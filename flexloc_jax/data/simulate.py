@@ -297,21 +297,31 @@ def ssim(a, b, sigma: float = 1.5) -> float:
   Wang et al. 2004: Gaussian window (sigma 1.5, 11 taps), K1 = 0.01, K2 = 0.03, L = 255, averaged over the
   'valid' region (the window fully inside the image).
   """
-  a, b = (_grey(x) for x in (a, b))
-  if a.shape != b.shape:
-    raise ValueError(f"ssim: image shapes differ: {a.shape} vs {b.shape}")
-  c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+  return _ssim_stats(a, sigma).ssim(_ssim_stats(b, sigma))
 
-  def blur(x):
-    return cv2.GaussianBlur(x, (11, 11), sigma, borderType=cv2.BORDER_REFLECT)
 
-  mu_a, mu_b = blur(a), blur(b)
-  saa = blur(a * a) - mu_a ** 2
-  sbb = blur(b * b) - mu_b ** 2
-  sab = blur(a * b) - mu_a * mu_b
-  s = ((2 * mu_a * mu_b + c1) * (2 * sab + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (saa + sbb + c2))
-  r = 5
-  return float(s[r:-r, r:-r].mean()) if min(s.shape) > 2 * r else float(s.mean())
+class _ssim_stats:
+  """Per-image SSIM terms (grey image, local mean, local variance), so that one image's are computed once
+  when it is compared with many others."""
+
+  def __init__(self, image, sigma: float = 1.5):
+    self.sigma = sigma
+    self.x = _grey(image)
+    self.mu = self._blur(self.x)
+    self.var = self._blur(self.x * self.x) - self.mu ** 2
+
+  def _blur(self, x):
+    return cv2.GaussianBlur(x, (11, 11), self.sigma, borderType=cv2.BORDER_REFLECT)
+
+  def ssim(self, other: "_ssim_stats") -> float:
+    if self.x.shape != other.x.shape:
+      raise ValueError(f"ssim: image shapes differ: {self.x.shape} vs {other.x.shape}")
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    cov = self._blur(self.x * other.x) - self.mu * other.mu
+    s = ((2 * self.mu * other.mu + c1) * (2 * cov + c2)) / (
+        (self.mu ** 2 + other.mu ** 2 + c1) * (self.var + other.var + c2))
+    r = 5
+    return float(s[r:-r, r:-r].mean()) if min(s.shape) > 2 * r else float(s.mean())
 
 
 def _grey(x) -> np.ndarray:
@@ -324,15 +334,16 @@ def _grey(x) -> np.ndarray:
 def max_ssim_to_train(first_frames: dict, views: Sequence[ViewSpec]) -> dict:
   """{view name: max SSIM of its first camera frames to the train views' (all node pairs; train: others)}."""
   train = [v for v in views if v.split == "train"]
+  stats = {name: [_ssim_stats(f) for f in frames] for name, frames in first_frames.items()}
   out = {}
   for v in views:
     best = -1.0
     for u in train:
       if u.name == v.name:
         continue
-      for fa in first_frames[v.name]:
-        for fb in first_frames[u.name]:
-          best = max(best, ssim(fa, fb))
+      for fa in stats[v.name]:
+        for fb in stats[u.name]:
+          best = max(best, fa.ssim(fb))
     out[v.name] = best if best > -1.0 else None
   return out
 
@@ -346,6 +357,7 @@ class _Job:
   preset: str
   seed: int
   write_mocap: bool     # Only one job per split writes mocap.hdf5 (the others' stays empty and is dropped).
+  cache_dir: str = ""   # Shared by the jobs: each view's car sound is computed once and reused by the others.
 
   @property
   def num_frames(self) -> int:
@@ -384,6 +396,21 @@ def _run_job(job: _Job, callback: Callable[[int], None] | None = None) -> dict:
   return first
 
 
+def _view_sound(view: ViewSpec, traj, seed: int, cache_dir: str) -> sim_sensors.CarSound:
+  """The view's CarSound; computed once per view and shared through `cache_dir` by the node jobs (the
+  result is the same whichever job computes it, so this changes no byte of the output)."""
+  path = os.path.join(cache_dir, f"sound_{view.index}.npy") if cache_dir else ""
+  if path and os.path.isfile(path):
+    return sim_sensors.CarSound.from_source(np.load(path))
+  sound = sim_sensors.CarSound(traj.times, traj.speed, view.num_frames * FRAME_MS / 1000 + 0.1,
+                               _rng(seed, view.index, 0, _SOUND))
+  if path:
+    tmp = f"{path}.{os.getpid()}.tmp.npy"
+    np.save(tmp, sound.source)
+    os.replace(tmp, path)  # Atomic: a concurrent reader sees the whole file or none.
+  return sound
+
+
 def _render_view_node(writer, view: ViewSpec, n: int, job: _Job, cam, dep, ss: int, callback) -> np.ndarray:
   seed, node_id = job.seed, job.node_id
   pose = view.nodes[n]
@@ -391,8 +418,7 @@ def _render_view_node(writer, view: ViewSpec, n: int, job: _Job, cam, dep, ss: i
   lost = mocap_dropouts(view, seed)
   renderer = sim_scene.NodeRenderer(pose, cam, dep, view.lighting, ss)
   radar = sim_sensors.RadarModel(pose)
-  sound = sim_sensors.CarSound(traj.times, traj.speed, view.num_frames * FRAME_MS / 1000 + 0.1,
-                               _rng(seed, view.index, 0, _SOUND))
+  sound = _view_sound(view, traj, seed, job.cache_dir)
   mics = sim_sensors.MicArray(pose, _rng(seed, view.index, n, _MICS))
   rng_cam = _rng(seed, view.index, n, _CAMERA)
   rng_depth = _rng(seed, view.index, n, _DEPTH)
@@ -492,8 +518,10 @@ def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool
   os.makedirs(parent, exist_ok=True)
   tmp = os.path.join(parent, f".{name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
   os.makedirs(os.path.join(tmp, ".jobs"))
+  cache_dir = os.path.join(tmp, ".jobs", "cache")
+  os.makedirs(cache_dir)
   jobs = [_Job(os.path.join(tmp, ".jobs", f"{split}_node{nid}"), nid,
-               tuple(v for v in views if v.split == split), preset, int(seed), nid == NODE_IDS[0])
+               tuple(v for v in views if v.split == split), preset, int(seed), nid == NODE_IDS[0], cache_dir)
           for split in SPLITS for nid in NODE_IDS]
   jobs.sort(key=lambda j: -j.num_frames)  # Longest first: balances the workers.
   total_node_frames = sum(j.num_frames for j in jobs)
@@ -585,7 +613,7 @@ def benchmark(preset: str = "cpu", frames: int = 150, seed: int = 0) -> dict:
   with tempfile.TemporaryDirectory() as d:
     t0, c0 = time.monotonic(), time.process_time()
     for nid in NODE_IDS:
-      _run_job(_Job(os.path.join(d, f"node{nid}"), nid, (view,), preset, seed, nid == 1), lambda k: None)
+      _run_job(_Job(os.path.join(d, f"node{nid}"), nid, (view,), preset, seed, nid == 1, d), lambda k: None)
     wall, cpu = time.monotonic() - t0, time.process_time() - c0
   # Per CPU-second too: on a shared machine wall time depends on the neighbours, CPU time much less.
   out = {"simulator.frames_per_s": round(frames / wall, 2), "simulator.frames_per_cpu_s": round(frames / cpu, 2),
