@@ -165,11 +165,12 @@ class SplitWriter:
     self._files: dict[tuple[str, int], h5py.File] = {}
     self._closed = False
     try:
-      self._files[("mocap", 0)] = h5py.File(os.path.join(self._tmp_dir, MOCAP_FILE), "w")
+      self._files[("mocap", 0)] = _limit_metadata_cache(h5py.File(os.path.join(self._tmp_dir, MOCAP_FILE), "w"))
       for n in self.node_ids:
         os.makedirs(os.path.join(self._tmp_dir, f"node_{n}"))
         for stem in FILE_STEMS:
-          self._files[(stem, n)] = h5py.File(os.path.join(self._tmp_dir, f"node_{n}", f"{stem}.hdf5"), "w")
+          path = os.path.join(self._tmp_dir, f"node_{n}", f"{stem}.hdf5")
+          self._files[(stem, n)] = _limit_metadata_cache(h5py.File(path, "w"))
     except BaseException:
       self.abort()
       raise
@@ -335,6 +336,19 @@ class SplitWriter:
     shutil.rmtree(self._tmp_dir, ignore_errors=True)
 
 
+def _limit_metadata_cache(f: h5py.File) -> h5py.File:
+  """Caps HDF5's per-file metadata cache at 1 MB (default: grows to 32 MB per file).
+
+  A split has 13 files and one group per frame in each; with the default cache a read or write pass
+  grows by ~0.25 MB per frame until 13 x 32 MB. Groups are visited once, in order, so a small cache
+  loses nothing (measured: reading is faster, writing as fast, and memory stays flat over 16k frames).
+  """
+  mdc = f.id.get_mdc_config()
+  mdc.set_initial_size, mdc.initial_size, mdc.min_size, mdc.max_size = True, 512 << 10, 128 << 10, 1 << 20
+  f.id.set_mdc_config(mdc)
+  return f
+
+
 def _fsync_dir(path: str) -> None:
   """fsyncs a directory so a rename inside it survives a crash (no-op where unsupported)."""
   try:
@@ -416,13 +430,7 @@ def _open_h5(path: str) -> h5py.File:
   except OSError as e:
     reason = str(e).splitlines()[0] if str(e) else type(e).__name__
     raise GdtmFormatError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {reason}") from None
-  # HDF5's metadata cache grows to 32 MB per file as a pass visits ~0.25 MB of group metadata per frame
-  # over 13 files, i.e. reader memory would grow with the split for hundreds of MB. We visit each group
-  # once in order, so a 1 MB cache loses nothing (measured: faster, and RSS stays flat).
-  mdc = f.id.get_mdc_config()
-  mdc.set_initial_size, mdc.initial_size, mdc.min_size, mdc.max_size = True, 512 << 10, 128 << 10, 1 << 20
-  f.id.set_mdc_config(mdc)
-  return f
+  return _limit_metadata_cache(f)
 
 
 def _parse_keys(keys, path: str) -> np.ndarray:
