@@ -95,14 +95,15 @@ def _draw_map(ax, fr, car_colour: str = "red"):
     for a in (yaw - half_fov, yaw + half_fov):
       ax.plot([pos[0], pos[0] + 2.5 * math.sin(a)], [pos[2], pos[2] + 2.5 * math.cos(a)], "-", c=f"C{k}", lw=0.8)
     ax.arrow(pos[0], pos[2], 0.6 * fwd[0], 0.6 * fwd[2], width=0.04, color=f"C{k}")
-    ax.text(pos[0], pos[2] - 0.35, f"node {k + 1}\n{pos[1]:.2f} m high", ha="center", va="top", fontsize=7,
-            color=f"C{k}")
+    ax.text(pos[0] - 0.45 * fwd[0], pos[2] - 0.45 * fwd[2], f"node {k + 1}\n{pos[1]:.2f} m high", ha="center",
+            va="center", fontsize=7, color=f"C{k}")
   ax.set_xlim(-hx - 0.2, hx + 0.2)
-  ax.set_ylim(-hz - 0.2, hz + 0.2)
+  # World is right-handed with y up: seen from above, +z points down the page when +x points right.
+  ax.set_ylim(hz + 0.2, -hz - 0.2)
   ax.set_aspect("equal")
   ax.set_xlabel("x (m)")
   ax.set_ylabel("z (m)")
-  ax.set_title("top-down map")
+  ax.set_title("map, seen from above")
 
 
 def show_frames(data_dir, view: str | None = None, frame: int = 0, out_png="frame.png", top_down: bool = True) -> str:
