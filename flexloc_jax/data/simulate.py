@@ -476,10 +476,13 @@ class _Progress:
     self.total, self.label, self.enabled = total, label, enabled
     self.start = time.monotonic()
     self._last = 0.0
+    # On a terminal the bar redraws in place; in a log file it is one line every 10 s instead.
+    self._tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+    self._every = 0.5 if self._tty else 10.0
 
   def update(self, done: float, force: bool = False) -> None:
     now = time.monotonic()
-    if not self.enabled or (not force and now - self._last < 0.5):
+    if not self.enabled or (not force and now - self._last < self._every):
       return
     self._last = now
     el = max(now - self.start, 1e-9)
@@ -488,13 +491,15 @@ class _Progress:
     frac = min(done / max(self.total, 1), 1.0)
     bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
     eta_s = f"{int(eta // 60)}:{int(eta % 60):02d}" if math.isfinite(eta) else "?"
-    sys.stderr.write(f"\r{self.label} [{bar}] {done:.0f}/{self.total} frames {rate:.1f} frames/s ETA {eta_s} ")
+    line = f"{self.label} [{bar}] {done:.0f}/{self.total} frames {rate:.1f} frames/s ETA {eta_s}"
+    sys.stderr.write(f"\r{line} " if self._tty else f"{line}\n")
     sys.stderr.flush()
 
   def close(self, done: float) -> None:
     if self.enabled:
       self.update(done, force=True)
-      sys.stderr.write("\n")
+      if self._tty:
+        sys.stderr.write("\n")
       sys.stderr.flush()
 
 
