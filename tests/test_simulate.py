@@ -227,7 +227,7 @@ def test_cpu_and_paper_split_counts_without_rendering():
     assert counts == {"train": 13, "val": 4, "test": 5}
     assert [v.name for v in views if v.split == "test"] == [f"test{k:02d}" for k in range(5)]
   p = simulate.get_preset("cpu")
-  assert p.frames == {"train": 909, "val": 500, "test": 500}
+  assert p.frames == {"train": 758, "val": 500, "test": 500}
 
 
 @pytest.mark.parametrize("seed", [0, 1, 7])

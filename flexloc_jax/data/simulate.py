@@ -111,10 +111,12 @@ PRESETS = {
     # Tests: seconds. 8 views of 24 frames, small images.
     "tiny": Preset("tiny", {"train": 4, "val": 2, "test": 2}, {"train": 24, "val": 24, "test": 24},
                    (54, 96), (30, 40), 2, {"train": (1,), "val": (), "test": ()}),
-    # The 2-core benchmark: 22 views; 909 frames (60 s) per train view, 500 per val and test view (the
-    # paper's test folders hold 500 frames). Images at half GDTM's size (a larger `-div`): camera 135x240,
-    # depth 60x80; the models resize to their input size anyway (config data.camera_hw = 64x112).
-    "cpu": Preset("cpu", {"train": 13, "val": 4, "test": 5}, {"train": 909, "val": 500, "test": 500},
+    # The 2-core benchmark: 22 views; 758 frames (50 s) per train view, 500 per val and test view (the
+    # paper's test folders hold 500 frames). DESIGN.md asks for about a minute per train view; 50 s keeps
+    # the whole run within 2 minutes on 2 cores with headroom (60 s views took ~150 CPU-s, most of it JPEG
+    # and HDF5 writing). Images at half GDTM's size (a larger `-div`): camera 135x240, depth 60x80; the
+    # models resize to their input size anyway (config data.camera_hw = 64x112).
+    "cpu": Preset("cpu", {"train": 13, "val": 4, "test": 5}, {"train": 758, "val": 500, "test": 500},
                   (135, 240), (60, 80), 2, {"train": (3, 9), "val": (2,), "test": ()}),
     # The paper's durations (105 min train, 35 min val, 55 min test over 13/4/5 views) at GDTM's
     # resolution (camera 270x480, depth 120x160).
