@@ -12,11 +12,15 @@ import sys
 
 from absl import app, flags
 
-USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError, OSError)
+USER_ERRORS = (ValueError, OSError, FloatingPointError)  # OSError covers missing files, permissions, full disk
 
 
 def _guard(main):
   def wrapped(argv):
+    # Orbax logs every checkpoint operation (INFO/WARNING); our own progress goes to stderr directly.
+    from absl import logging as absl_logging
+    if not os.environ.get("FLEXLOC_DEBUG"):
+      absl_logging.set_verbosity(absl_logging.ERROR)
     try:
       return main(argv)
     except USER_ERRORS as e:

@@ -84,6 +84,7 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   # Head.
   m.head_hidden = m.token_dim        # Gaussian head hidden width (two distinct layers).
   m.mean_scale_cm = 200.0            # Mean = (sigmoid - 0.5) * 2 * scale: predictions span +-200 cm.
+  m.imagenet_weights = ""            # torchvision ResNet-18 state dict (.safetensors or .pth) for camera/depth.
   # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.
   m.late_mean_scale_cm = (400.0, 150.0, 400.0)  # Local-frame (x, y, z) mean range in cm.
 
@@ -99,4 +100,17 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   t.log_every = {"tiny": 5, "cpu": 50, "paper": 100}[size]     # Steps between progress lines.
   t.eval_every = {"tiny": 10, "cpu": 500, "paper": 2000}[size]  # Steps between validations/checkpoints.
   t.keep_checkpoints = 2             # Latest checkpoints kept (the best is kept in addition).
+  t.eval_batch_size = {"tiny": 8, "cpu": 64, "paper": 64}[size]  # Validation / test batch size.
+  t.fault_nan_step = -1              # Test hook: make the loss NaN at this step (-1: never).
+
+  # ---------------------------------------------------------------- pretrain
+  # The paper pretrains the mmWave and audio transformer backbones per modality on 5 minutes of one
+  # training view before the main training; their weights are then loaded into the model.
+  p = c.pretrain = ml_collections.ConfigDict()
+  p.enabled = True                   # Run the stage before training from scratch (skipped on resume).
+  p.modalities = ("audio", "radar")  # Backbones pretrained alone.
+  p.view = 0                         # Training view (index within the train split) used.
+  p.frames = 4500                    # Frames of that view used (5 min at 15 Hz).
+  p.steps = {"tiny": 4, "cpu": 300, "paper": 3000}[size]  # Steps per backbone.
+  p.learning_rate = 5e-4             # Adam learning rate of the stage.
   return c

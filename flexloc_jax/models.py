@@ -169,6 +169,9 @@ class FlexLoc(nn.Module):
       token_mask.append(jnp.repeat(modality_mask[:, :, mi], kt, axis=1))  # (B, N*kt)
     tokens = jnp.concatenate(tokens, axis=1)                            # (B, T, D), modality-major
     token_mask = jnp.concatenate(token_mask, axis=1)                    # (B, T)
+    # Masked tokens are excluded by the attention mask and the pooling; zeroing them too guarantees that
+    # no inf/NaN from a masked slot can reach the output through 0 * inf in the attention average.
+    tokens = jnp.where(token_mask[..., None], tokens, 0.0)
     f = s.fusion
     fused = TransformerEncoder(f.depth, f.heads, f.dim_head, f.mlp_dim, f.dropout, affine_norm=True,
                                name="fusion")(tokens, train=train, key_mask=token_mask)

@@ -87,12 +87,17 @@ class BatchNorm(nn.Module):
       safe = jnp.maximum(count, 1.0)
       mean = jnp.sum(w * x, axis=axes) / safe
       var = jnp.sum(w * jnp.square(x - mean), axis=axes) / safe
+      has_rows = count > 0
       if not self.is_initializing():
         unbiased = var * count / jnp.maximum(count - 1.0, 1.0)
-        has_rows = count > 0  # An all-masked batch leaves the running statistics unchanged.
+        # An all-masked batch (a dropped modality) leaves the running statistics unchanged.
         m = self.momentum
         ra_mean.value = jnp.where(has_rows, (1 - m) * ra_mean.value + m * mean, ra_mean.value)
         ra_var.value = jnp.where(has_rows, (1 - m) * ra_var.value + m * unbiased, ra_var.value)
+      # With no rows the batch statistics are 0/0; normalising by var = 0 would amplify every layer by
+      # 1/sqrt(eps) until it overflows. Those outputs are masked downstream, but must stay finite.
+      mean = jnp.where(has_rows, mean, ra_mean.value)
+      var = jnp.where(has_rows, var, ra_var.value)
     else:
       mean, var = ra_mean.value, ra_var.value
     return (x - mean) * jax.lax.rsqrt(var + self.eps) * scale + bias

@@ -1,0 +1,500 @@
+"""Training: `bin/train --config=configs/NAME.py[:SIZE] --workdir=DIR` calls `train_and_evaluate(config, workdir)`.
+
+Stages (each commented below where it happens):
+  1. data: resolve `config.data.root` (simulate the default synthetic dataset when absent), open the
+     cached train/val/test splits;
+  2. model and optimizer: build from the config, init, optionally load ImageNet ResNet weights and the
+     pretrained transformer backbones (`pretrain` stage), Adam with frozen stages masked out;
+  3. resume: restore the newest checkpoint of the workdir (model, optimizer, data position) if any;
+  4. loop: jitted `train_step` (modality dropout drawn inside), progress line, JSONL metrics,
+     validation + checkpoints every `train.eval_every` steps, NaN/inf stop;
+  5. test: evaluate the best checkpoint on the test views.
+
+BatchNorm, as the reference does (ARCHITECTURE_REFERENCE.md 10.6): every BatchNorm, also in the frozen
+ResNet stages, runs in training mode during training (batch statistics, running statistics updated);
+evaluation uses the running statistics. Frozen stages only stop their parameters from changing.
+
+Shape letters: B batch, N nodes, M modalities.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import sys
+import time
+from typing import Any, Callable, Optional
+
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from flax import struct
+
+from flexloc_jax import checkpointing, models
+from flexloc_jax.nn import heads
+
+SPLITS = ("train", "val", "test")
+INPUT_KEYS = ("camera", "depth", "audio", "radar")
+
+
+class TrainState(struct.PyTreeNode):
+  """Everything that changes during training, as one pytree."""
+  step: jax.Array
+  params: Any
+  batch_stats: Any
+  opt_state: Any
+
+  def model_variables(self):
+    return {"params": self.params, "batch_stats": self.batch_stats}
+
+
+# ------------------------------------------------------------------------------------------ optimizer
+
+
+def make_optimizer(config, params, spec: models.ModelSpec) -> optax.GradientTransformation:
+  """Adam (PyTorch defaults) at `train.learning_rate`, optional global-norm clipping; frozen params masked."""
+  t = config.train
+  tx = optax.adam(t.learning_rate, b1=0.9, b2=0.999, eps=1e-8)
+  if t.grad_clip_norm > 0:
+    tx = optax.chain(optax.clip_by_global_norm(t.grad_clip_norm), tx)
+  labels = jax.tree.map(lambda trainable: "train" if trainable else "frozen", models.frozen_mask(params, spec))
+  return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+
+
+# ------------------------------------------------------------------------------------------ steps
+
+
+def draw_modality_keep(rng: jax.Array, rows: int, num_modalities: int, keep_prob: float) -> jax.Array:
+  """(rows, M) bool: each modality kept with `keep_prob`, each row redrawn until it keeps at least one.
+
+  This is the reference's rule (ARCHITECTURE_REFERENCE.md 6): with p = 0.5 it is a uniform draw over the
+  2^M - 1 non-empty subsets. Rows are independent, so only empty rows are redrawn.
+  """
+  def draw(i):
+    return jax.random.bernoulli(jax.random.fold_in(rng, i), keep_prob, (rows, num_modalities))
+
+  def not_done(carry):
+    return ~jnp.all(jnp.any(carry[1], axis=-1))
+
+  def redraw(carry):
+    i, keep = carry
+    fresh = draw(i)
+    return i + 1, jnp.where(jnp.any(keep, axis=-1, keepdims=True), keep, fresh)
+
+  return jax.lax.while_loop(not_done, redraw, (jnp.int32(1), draw(0)))[1]
+
+
+def loss_terms(mean, cov, target, weight, mse_weight):
+  """Weighted batch mean of NLL + mse_weight * MSE, and the per-term means, over rows with weight 1."""
+  nll = heads.gaussian_nll(mean, cov, target)
+  mse = heads.squared_error(mean, target)
+  dist = jnp.linalg.norm(mean - target, axis=-1)
+  w = weight.astype(jnp.float32)
+  denom = jnp.maximum(jnp.sum(w), 1.0)
+  avg = lambda x: jnp.sum(jnp.where(weight, x, 0.0)) / denom
+  return avg(nll + mse_weight * mse), {"nll": avg(nll), "mse": avg(mse), "dist_cm": avg(dist)}
+
+
+def make_train_step(model: models.FlexLoc, config, tx: optax.GradientTransformation) -> Callable:
+  """The pure step `train_step(state, batch, rng) -> (state, metrics)`; jit it once.
+
+  Modality dropout is drawn from `rng` (per batch, or per sample with `train.per_sample_dropout`) and
+  AND-ed into the availability mask. A non-finite loss leaves the state unchanged and reports
+  `finite = False`, so the caller can stop with the last good state intact.
+  """
+  t = config.train
+  num_modalities = len(model.spec.modalities)
+
+  def train_step(state: TrainState, batch, rng):
+    keep_rng, dropout_rng = jax.random.split(rng)
+    b = batch["target"].shape[0]
+    keep = draw_modality_keep(keep_rng, b if t.per_sample_dropout else 1, num_modalities, t.modality_keep_prob)
+    mask = batch["modality_mask"] & keep[:, None, :]                 # (B, N, M)
+    # A sample whose kept modalities are all missing has no tokens: it gives no loss.
+    weight = batch["valid"] & jnp.any(mask, axis=(1, 2))
+    inputs = {k: batch[k] for k in model.spec.modalities}
+
+    def loss_fn(params):
+      (mean, cov), updates = model.apply(
+          {"params": params, "batch_stats": state.batch_stats}, inputs, batch["pose7"], mask, train=True,
+          rngs={"dropout": dropout_rng}, mutable=["batch_stats"])
+      loss, terms = loss_terms(mean, cov, batch["target"], weight, t.mse_weight)
+      loss = jnp.where(state.step == t.fault_nan_step, jnp.nan, loss)  # test hook for the NaN guard
+      return loss, (terms, updates["batch_stats"])
+
+    (loss, (terms, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    grad_norm = optax.global_norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    keep_old = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+    new_state = TrainState(step=state.step + 1,
+                           params=keep_old(params, state.params),
+                           batch_stats=keep_old(batch_stats, state.batch_stats),
+                           opt_state=keep_old(opt_state, state.opt_state))
+    metrics = {"loss": loss, **terms, "grad_norm": grad_norm, "param_norm": optax.global_norm(params),
+               "modalities_kept": jnp.mean(jnp.sum(keep, -1).astype(jnp.float32)), "finite": finite}
+    return new_state, metrics
+
+  return train_step
+
+
+def make_eval_step(model: models.FlexLoc) -> Callable:
+  """`eval_step(variables, batch) -> (mean (B, 2), cov (B, 2, 2))` with every available modality."""
+  def eval_step(variables, batch):
+    inputs = {k: batch[k] for k in model.spec.modalities}
+    return model.apply(variables, inputs, batch["pose7"], batch["modality_mask"], train=False)
+  return eval_step
+
+
+def to_device(batch: dict) -> dict:
+  """Host numpy batch -> device arrays (only the keys the steps read)."""
+  keep = INPUT_KEYS + ("pose7", "modality_mask", "target", "valid")
+  return {k: jnp.asarray(v) for k, v in batch.items() if k in keep}
+
+
+# ------------------------------------------------------------------------------------------ data
+
+
+def resolve_data_root(config) -> str:
+  """`config.data.root`, simulated first when absent and `data.simulate_if_missing` (the embedded default)."""
+  d = config.data
+  root = os.path.abspath(d.root)
+  if all(os.path.isdir(os.path.join(root, s)) for s in SPLITS):
+    return root
+  if os.path.exists(root) and not d.simulate_if_missing:
+    missing = [s for s in SPLITS if not os.path.isdir(os.path.join(root, s))]
+    raise FileNotFoundError(f"config.data.root: {root} lacks split directories {missing} (expected train/ val/ test/)")
+  if not d.simulate_if_missing:
+    raise FileNotFoundError(f"config.data.root: {root} does not exist and data.simulate_if_missing is False")
+  if os.path.exists(root):
+    raise FileExistsError(f"config.data.root: {root} exists but is not a complete dataset (train/ val/ test/)")
+  from flexloc_jax.data import simulate
+  print(f"data: {root} is absent; simulating the synthetic '{d.sim_preset}' dataset (seed {d.sim_seed})",
+        file=sys.stderr, flush=True)
+  try:
+    simulate.simulate_dataset(root, preset=d.sim_preset, seed=d.sim_seed, progress=True)
+  except FileExistsError:
+    pass  # Another process finished the same simulation first.
+  return root
+
+
+def open_splits(config, root: str, names=SPLITS) -> dict:
+  from flexloc_jax.data import pipeline
+  cache = config.data.cache_dir or None
+  return {name: pipeline.open_split(os.path.join(root, name), config.data, cache) for name in names}
+
+
+class SubsetSplit:
+  """A view of a CachedSplit restricted to some frame indices (used by the pretraining stage)."""
+
+  def __init__(self, split, indices):
+    self.split = split
+    self.indices = np.asarray(indices, np.int64)
+    self.cache_dir = f"{split.cache_dir}[{len(self.indices)} frames]"
+
+  def __len__(self):
+    return len(self.indices)
+
+  def get(self, idx):
+    return self.split.get(self.indices[np.asarray(idx)])
+
+
+# ------------------------------------------------------------------------------------------ evaluation
+
+
+def predict(eval_step, variables, split, batch_size: int) -> dict:
+  """Runs `eval_step` over a whole split in frame order; returns host arrays for the valid rows."""
+  from flexloc_jax.data import pipeline
+  out = {k: [] for k in ("mean", "cov", "target", "view", "frame", "timestamp", "modality_mask")}
+  for batch in pipeline.BatchIterator(split, batch_size, shuffle=False, drop_remainder=False):
+    mean, cov = eval_step(variables, to_device(batch))
+    v = batch["valid"]
+    out["mean"].append(np.asarray(mean)[v])
+    out["cov"].append(np.asarray(cov)[v])
+    for k in ("target", "view", "frame", "timestamp", "modality_mask"):
+      out[k].append(batch[k][v])
+  return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def distance_metrics(pred: dict) -> dict:
+  """Mean/median distance (cm) and the reference's median per-sample MSE (element sorted[n // 2])."""
+  dist = np.linalg.norm(pred["mean"] - pred["target"], axis=-1)
+  mse = np.mean((pred["mean"] - pred["target"]) ** 2, axis=-1)
+  return {"mean_dist_cm": float(dist.mean()), "median_dist_cm": float(np.median(dist)),
+          "median_mse": float(np.sort(mse)[len(mse) // 2]), "frames": int(len(dist))}
+
+
+def per_view_distance(pred: dict, view_names) -> dict:
+  dist = np.linalg.norm(pred["mean"] - pred["target"], axis=-1)
+  return {view_names[v]: float(dist[pred["view"] == v].mean()) for v in np.unique(pred["view"])}
+
+
+# ------------------------------------------------------------------------------------------ logging
+
+
+class MetricWriter:
+  """JSONL metrics in the workdir (appended across resumes), plus TensorBoard when tensorboardX exists."""
+
+  def __init__(self, workdir: str):
+    self.path = os.path.join(workdir, "metrics.jsonl")
+    self.tb = None
+    try:
+      from tensorboardX import SummaryWriter
+      self.tb = SummaryWriter(os.path.join(workdir, "tb"))
+    except ImportError:
+      pass
+
+  def write(self, step: int, kind: str, metrics: dict) -> None:
+    row = {"step": int(step), "kind": kind, "time": time.time(),
+           **{k: (float(v) if np.ndim(v) == 0 else v) for k, v in metrics.items()}}
+    with open(self.path, "a") as fh:
+      fh.write(json.dumps(row) + "\n")
+    if self.tb is not None:
+      for k, v in metrics.items():
+        if np.ndim(v) == 0:
+          self.tb.add_scalar(f"{kind}/{k}", float(v), step)
+
+  def close(self) -> None:
+    if self.tb is not None:
+      self.tb.close()
+
+
+def _fmt_eta(seconds: float) -> str:
+  seconds = max(0, int(seconds))
+  h, rem = divmod(seconds, 3600)
+  m, s = divmod(rem, 60)
+  return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def log(msg: str) -> None:
+  print(msg, file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------------------ pretraining
+
+
+def pretrain_backbones(config, workdir: str, train_split) -> dict:
+  """The paper's backbone pretraining: each transformer backbone (audio, radar) is trained alone (its
+  modality only, no conditioning) on the first `pretrain.frames` frames of training view `pretrain.view`.
+
+  The result is cached as `<workdir>/pretrain/<modality>.msgpack` (written atomically), so a resumed run
+  does not pretrain again. Returns {modality: backbone params}.
+  """
+  p = config.pretrain
+  out = {}
+  idx = np.nonzero(train_split.arrays["view"][:] == p.view)[0][: p.frames]
+  if len(idx) < config.train.batch_size:
+    raise ValueError(f"pretrain: view {p.view} of the train split has {len(idx)} frames, fewer than the batch size")
+  for modality in p.modalities:
+    path = os.path.join(workdir, "pretrain", f"{modality}.msgpack")
+    if os.path.exists(path):
+      with open(path, "rb") as fh:
+        out[modality] = flax.serialization.msgpack_restore(fh.read())
+      continue
+    cfg = ml_collections.ConfigDict(config.to_dict())
+    cfg.model.conditioning = "none"
+    cfg.data.modalities = (modality,)
+    cfg.train.learning_rate = p.learning_rate
+    cfg.train.modality_keep_prob = 1.0
+    m_index = list(config.data.modalities).index(modality)
+    subset = SubsetSplit(train_split, idx)
+    select = lambda b: {**b, "modality_mask": b["modality_mask"][..., [m_index]]}
+    log(f"pretrain: {modality} backbone, {p.steps} steps on {len(idx)} frames of train view {p.view}")
+    state, model, _ = _fit(cfg, subset, p.steps, select=select, seed=config.seed + 1000 + m_index,
+                           label=f"pretrain/{modality}")
+    params = jax.device_get(state.params[f"{modality}_backbone"])
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "wb") as fh:
+      fh.write(flax.serialization.msgpack_serialize(params))
+    os.replace(tmp, path)
+    out[modality] = params
+  return out
+
+
+def _fit(cfg, split, steps: int, *, select=lambda b: b, seed: int, label: str):
+  """A plain training loop without checkpoints (the pretraining stage)."""
+  from flexloc_jax.data import pipeline
+  model = models.build_model(cfg)
+  variables = models.init_variables(model, jax.random.key(seed), cfg)
+  tx = make_optimizer(cfg, variables["params"], model.spec)
+  state = TrainState(jnp.int32(0), variables["params"], variables.get("batch_stats", {}),
+                     tx.init(variables["params"]))
+  step_fn = jax.jit(make_train_step(model, cfg, tx), donate_argnums=0)
+  it = pipeline.BatchIterator(split, cfg.train.batch_size, shuffle=True, seed=seed)
+  base = jax.random.key(seed)
+  t0 = time.time()
+  metrics = {}
+  for i in range(steps):
+    state, metrics = step_fn(state, to_device(select(next(it))), jax.random.fold_in(base, i))
+    if (i + 1) % max(1, cfg.train.log_every) == 0 or i + 1 == steps:
+      m = jax.device_get(metrics)
+      log(f"{label} step {i + 1}/{steps} loss {m['loss']:.3f} dist {m['dist_cm']:.1f} cm "
+          f"({(i + 1) / (time.time() - t0):.1f} steps/s)")
+  return state, model, metrics
+
+
+# ------------------------------------------------------------------------------------------ main loop
+
+
+def _check_workdir(workdir: str) -> None:
+  """Fails before any compute when the workdir cannot be written (read-only, full disk)."""
+  os.makedirs(workdir, exist_ok=True)
+  probe = os.path.join(workdir, f".write-probe-{os.getpid()}")
+  try:
+    with open(probe, "wb") as fh:
+      fh.write(b"\0" * (1 << 20))  # 1 MiB: a full disk fails here, not at the first checkpoint.
+      fh.flush()
+      os.fsync(fh.fileno())
+  except OSError as e:
+    raise OSError(f"workdir {workdir}: not writable ({e.strerror or e})") from None
+  finally:
+    if os.path.exists(probe):
+      os.remove(probe)
+
+
+def validate_config(config) -> None:
+  """Config faults that would only show up later: one clear line before any compute."""
+  t = config.train
+  if t.batch_size < 1:
+    raise ValueError(f"config.train.batch_size: expected >= 1, got {t.batch_size}")
+  if t.num_steps < 0:
+    raise ValueError(f"config.train.num_steps: expected >= 0, got {t.num_steps}")
+  if not 0 < t.modality_keep_prob <= 1:
+    raise ValueError(f"config.train.modality_keep_prob: expected in (0, 1], got {t.modality_keep_prob}")
+  r, d = config.data.radar_hw
+  p1, p2 = config.model.radar_patch
+  if r % p1 or d % p2:
+    raise ValueError(f"config.model.radar_patch {tuple(config.model.radar_patch)} does not divide "
+                     f"config.data.radar_hw {tuple(config.data.radar_hw)}")
+  n_win = (config.data.audio_len - config.model.audio_window) // config.model.audio_hop + 1
+  if config.model.audio_window > config.data.audio_len or n_win + 1 > config.model.audio_pos_len:
+    raise ValueError(f"config.model.audio_pos_len {config.model.audio_pos_len} < {n_win + 1} audio tokens "
+                     f"(audio_len {config.data.audio_len}, window {config.model.audio_window}, hop "
+                     f"{config.model.audio_hop})")
+  for name in ("camera_hw", "depth_hw"):
+    h, w = getattr(config.data, name)
+    if h < 8 or w < 8:
+      raise ValueError(f"config.data.{name} {(h, w)}: ResNet-18 needs inputs of at least 8x8")
+  models.ModelSpec.from_config(config)
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
+  """Trains `config` in `workdir` (resuming from its newest checkpoint) and evaluates the best checkpoint
+  on the test split. Returns the final summary (also written to `<workdir>/results.json`)."""
+  validate_config(config)
+  workdir = os.path.abspath(workdir)
+  _check_workdir(workdir)
+  with open(os.path.join(workdir, "config.json"), "w") as fh:
+    fh.write(config.to_json(indent=2))
+  t = config.train
+
+  # 1. Data.
+  root = resolve_data_root(config)
+  splits = open_splits(config, root)
+  from flexloc_jax.data import pipeline
+  if len(splits["train"]) < t.batch_size:
+    raise ValueError(f"train split {root}/train: {len(splits['train'])} frames < batch size {t.batch_size}")
+
+  # 2. Model and optimizer.
+  model = models.build_model(config)
+  variables = models.init_variables(model, jax.random.key(config.seed), config)
+  tx = make_optimizer(config, variables["params"], model.spec)
+  ckpts = checkpointing.Checkpoints(workdir, keep=t.keep_checkpoints)
+  state = TrainState(jnp.int32(0), variables["params"], variables.get("batch_stats", {}),
+                     tx.init(variables["params"]))
+  train_it = pipeline.BatchIterator(splits["train"], t.batch_size, shuffle=True, seed=config.seed)
+  best_dist = math.inf
+
+  # 3. Resume, or start fresh (ImageNet weights and pretrained backbones only when fresh).
+  if ckpts.latest_step() is not None:
+    model_vars, opt, data_state, meta = ckpts.restore(state.model_variables(),
+                                                      {"step": state.step, "opt_state": state.opt_state})
+    state = TrainState(jnp.asarray(opt["step"]), model_vars["params"], model_vars["batch_stats"], opt["opt_state"])
+    train_it.set_state(data_state)
+    best_dist = float(meta.get("best_val_dist_cm", math.inf))
+    log(f"resume: {workdir} from step {int(state.step)}")
+  else:
+    if config.model.imagenet_weights:
+      from flexloc_jax import torch_weights
+      loaded = torch_weights.load_resnet18_into(state.model_variables(), config.model.imagenet_weights,
+                                                ("camera_backbone", "depth_backbone"))
+      state = state.replace(params=loaded["params"], batch_stats=loaded["batch_stats"],
+                            opt_state=tx.init(loaded["params"]))
+      log(f"init: camera/depth ResNet-18 from {config.model.imagenet_weights}")
+    if config.pretrain.enabled and t.num_steps > 0:
+      pre = pretrain_backbones(config, workdir, splits["train"])
+      params = flax.core.unfreeze(state.params)
+      for modality, backbone in pre.items():
+        params[f"{modality}_backbone"] = jax.tree.map(jnp.asarray, backbone)
+      state = state.replace(params=params, opt_state=tx.init(params))
+
+  train_step = jax.jit(make_train_step(model, config, tx), donate_argnums=0)
+  eval_step = jax.jit(make_eval_step(model))
+  writer = MetricWriter(workdir)
+  base_rng = jax.random.key(config.seed)
+  start = int(state.step)
+  t0, last_t, last_step = time.time(), time.time(), start
+  log(f"train: {config.model.conditioning} ({config.size}), steps {start}->{t.num_steps}, batch {t.batch_size}, "
+      f"{len(splits['train'])} train frames, workdir {workdir}")
+
+  def validate_and_save(step: int):
+    nonlocal best_dist
+    pred = predict(eval_step, state.model_variables(), splits["val"], t.eval_batch_size)
+    val = distance_metrics(pred)
+    is_best = val["mean_dist_cm"] < best_dist
+    best_dist = min(best_dist, val["mean_dist_cm"])
+    writer.write(step, "val", val)
+    meta = {"step": step, "config": config.to_dict(), "val": val, "best_val_dist_cm": best_dist}
+    ckpts.save(step, state.model_variables(), {"step": state.step, "opt_state": state.opt_state},
+               train_it.get_state(), json.loads(json.dumps(meta, default=str)), best=is_best)
+    log(f"val step {step}: mean {val['mean_dist_cm']:.2f} cm, median MSE {val['median_mse']:.1f}"
+        f"{' (best)' if is_best else ''}")
+
+  # 4. Loop.
+  try:
+    for step in range(start, t.num_steps):
+      batch = to_device(next(train_it))
+      state, metrics = train_step(state, batch, jax.random.fold_in(base_rng, step))
+      metrics = jax.device_get(metrics)
+      if not metrics["finite"]:
+        raise FloatingPointError(
+            f"step {step}: non-finite loss ({metrics['loss']}) or gradient norm ({metrics['grad_norm']}); "
+            f"stopped, the last good checkpoint (step {ckpts.latest_step()}) is kept")
+      done = step + 1
+      if done % t.log_every == 0 or done == t.num_steps:
+        now = time.time()
+        sps = (done - last_step) * t.batch_size / max(now - last_t, 1e-9)
+        eta = (t.num_steps - done) * (now - last_t) / max(done - last_step, 1)
+        log(f"step {done}/{t.num_steps} loss {metrics['loss']:.3f} dist {metrics['dist_cm']:.1f} cm "
+            f"|g| {metrics['grad_norm']:.2f} {sps:.1f} samples/s ETA {_fmt_eta(eta)}")
+        writer.write(done, "train", {k: v for k, v in metrics.items() if k != "finite"} | {"samples_per_s": sps})
+        last_t, last_step = now, done
+      if done % t.eval_every == 0 or done == t.num_steps:
+        validate_and_save(done)
+        last_t = time.time()  # Keep validation and checkpoint time out of the training rate.
+  finally:
+    ckpts.wait()
+    writer.close()
+  train_time = time.time() - t0
+
+  # 5. Test: the best checkpoint on the test views.
+  results = {"workdir": workdir, "steps": int(state.step), "train_time_s": train_time,
+             "samples_per_s": (int(state.step) - start) * t.batch_size / max(train_time, 1e-9)}
+  if ckpts.best_step() is not None or ckpts.latest_step() is not None:
+    best_vars, meta, best_step = checkpointing.restore_model(workdir, state.model_variables())
+    pred = predict(eval_step, best_vars, splits["test"], t.eval_batch_size)
+    results.update(best_step=best_step, test=distance_metrics(pred),
+                   test_per_view=per_view_distance(pred, splits["test"].view_names))
+    log(f"test (best checkpoint, step {best_step}): mean {results['test']['mean_dist_cm']:.2f} cm over "
+        f"{results['test']['frames']} frames; per view " +
+        ", ".join(f"{k} {v:.1f}" for k, v in results["test_per_view"].items()))
+  ckpts.close()
+  with open(os.path.join(workdir, "results.json"), "w") as fh:
+    json.dump(results, fh, indent=2)
+  return results
