@@ -29,6 +29,7 @@ import jax.numpy as jnp
 
 from flexloc_jax.nn.backbones import AudioEncoder, RadarViT, ResNet18, TransformerSpec, resnet_frozen_prefixes
 from flexloc_jax.nn.conditional import CondConvHyperNet, PoseExpand, cond_conv1d
+from flexloc_jax.nn import heads
 from flexloc_jax.nn.heads import Adapter, GaussianHead
 from flexloc_jax.nn.layers import Linear, layer_norm
 from flexloc_jax.nn.transformer import Attention, TransformerEncoder
@@ -235,6 +236,31 @@ def count_params(params, predicate=None) -> int:
     if predicate is None or predicate(_path_names(path)):
       total += int(leaf.size)
   return total
+
+
+def gaussian_loss(mean, cov, target, weight, mse_weight):
+  """Mean over rows with `weight` of NLL + mse_weight * MSE (the reference loss), and per-term means.
+
+  The reference sums over the batch and divides by the constant 64 (a short batch is down-weighted);
+  we average over the rows that count (training batches are full, so this is the same up to scale).
+  """
+  nll = heads.gaussian_nll(mean, cov, target)
+  mse = heads.squared_error(mean, target)
+  dist = jnp.sqrt(jnp.sum(jnp.square(mean - target), axis=-1) + 1e-12)
+  denom = jnp.maximum(jnp.sum(weight.astype(jnp.float32)), 1.0)
+  avg = lambda x: jnp.sum(jnp.where(weight, x, 0.0)) / denom
+  return avg(nll + mse_weight * mse), {"nll": avg(nll), "mse": avg(mse), "dist_cm": avg(dist)}
+
+
+def training_loss(spec, outputs, batch, modality_mask, weight, mse_weight):
+  """The training loss of a model's raw `outputs` on `batch` -> (loss, {term: value})."""
+  mean, cov = outputs
+  return gaussian_loss(mean, cov, batch["target"], weight, mse_weight)
+
+
+def global_gaussian(spec, outputs, batch, modality_mask):
+  """A model's raw `outputs` -> the per-frame global Gaussian (mean (B, 2), cov (B, 2, 2)) in cm."""
+  return outputs
 
 
 def is_conditioning(names) -> bool:

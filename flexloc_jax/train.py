@@ -88,17 +88,6 @@ def draw_modality_keep(rng: jax.Array, rows: int, num_modalities: int, keep_prob
   return jax.lax.while_loop(not_done, redraw, (jnp.int32(1), draw(0)))[1]
 
 
-def loss_terms(mean, cov, target, weight, mse_weight):
-  """Weighted batch mean of NLL + mse_weight * MSE, and the per-term means, over rows with weight 1."""
-  nll = heads.gaussian_nll(mean, cov, target)
-  mse = heads.squared_error(mean, target)
-  dist = jnp.linalg.norm(mean - target, axis=-1)
-  w = weight.astype(jnp.float32)
-  denom = jnp.maximum(jnp.sum(w), 1.0)
-  avg = lambda x: jnp.sum(jnp.where(weight, x, 0.0)) / denom
-  return avg(nll + mse_weight * mse), {"nll": avg(nll), "mse": avg(mse), "dist_cm": avg(dist)}
-
-
 def make_train_step(model: models.FlexLoc, config, tx: optax.GradientTransformation) -> Callable:
   """The pure step `train_step(state, batch, rng) -> (state, metrics)`; jit it once.
 
@@ -119,12 +108,12 @@ def make_train_step(model: models.FlexLoc, config, tx: optax.GradientTransformat
     inputs = {k: batch[k] for k in model.spec.modalities}
 
     def loss_fn(params):
-      (mean, cov), updates = model.apply(
+      outputs, updates = model.apply(
           {"params": params, "batch_stats": state.batch_stats}, inputs, batch["pose7"], mask, train=True,
           rngs={"dropout": dropout_rng}, mutable=["batch_stats"])
-      loss, terms = loss_terms(mean, cov, batch["target"], weight, t.mse_weight)
+      loss, terms = models.training_loss(model.spec, outputs, batch, mask, weight, t.mse_weight)
       loss = jnp.where(state.step == t.fault_nan_step, jnp.nan, loss)  # test hook for the NaN guard
-      return loss, (terms, updates["batch_stats"])
+      return loss, (terms, updates.get("batch_stats", state.batch_stats))
 
     (loss, (terms, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
@@ -144,16 +133,18 @@ def make_train_step(model: models.FlexLoc, config, tx: optax.GradientTransformat
 
 
 def make_eval_step(model: models.FlexLoc) -> Callable:
-  """`eval_step(variables, batch) -> (mean (B, 2), cov (B, 2, 2))` with every available modality."""
+  """`eval_step(variables, batch) -> (mean (B, 2), cov (B, 2, 2))` in global (x, z) cm, with every
+  available modality."""
   def eval_step(variables, batch):
     inputs = {k: batch[k] for k in model.spec.modalities}
-    return model.apply(variables, inputs, batch["pose7"], batch["modality_mask"], train=False)
+    outputs = model.apply(variables, inputs, batch["pose7"], batch["modality_mask"], train=False)
+    return models.global_gaussian(model.spec, outputs, batch, batch["modality_mask"])
   return eval_step
 
 
 def to_device(batch: dict) -> dict:
   """Host numpy batch -> device arrays (only the keys the steps read)."""
-  keep = INPUT_KEYS + ("pose7", "modality_mask", "target", "valid")
+  keep = INPUT_KEYS + ("pose7", "modality_mask", "target", "valid", "node_rot", "node_pos")
   return {k: jnp.asarray(v) for k, v in batch.items() if k in keep}
 
 
