@@ -21,17 +21,25 @@ import struct
 import flax
 import numpy as np
 
-_ST_DTYPES = {"F32": np.float32, "F16": np.float16, "F64": np.float64, "I64": np.int64, "I32": np.int32,
-              "BF16": None}
+# safetensors dtype -> little-endian numpy dtype. BF16 has no numpy dtype: it is read as uint16 and widened
+# to float32 by a 16-bit shift (bf16 is the top half of a float32), which is exact.
+_ST_DTYPES = {"F64": "<f8", "F32": "<f4", "F16": "<f2", "BF16": "<u2", "I64": "<i8", "I32": "<i4",
+              "I16": "<i2", "I8": "i1", "U8": "u1", "BOOL": "?"}
+
+
+def _bf16_to_f32(bits: np.ndarray) -> np.ndarray:
+  return (bits.astype(np.uint32) << 16).view(np.float32)
 
 
 def read_safetensors(path: str) -> dict:
-  """{name: np.ndarray} from a .safetensors file (numpy only)."""
+  """{name: np.ndarray} from a .safetensors file (numpy only); floating tensors come back as float32."""
   with open(path, "rb") as fh:
     raw = fh.read()
   if len(raw) < 8:
     raise ValueError(f"{path}: not a safetensors file (too short)")
   (n,) = struct.unpack("<Q", raw[:8])
+  if 8 + n > len(raw):
+    raise ValueError(f"{path}: not a safetensors file (header length {n} exceeds the file)")
   try:
     header = json.loads(raw[8:8 + n])
   except (ValueError, UnicodeDecodeError):
@@ -45,8 +53,15 @@ def read_safetensors(path: str) -> dict:
     if dtype is None:
       raise ValueError(f"{path}: tensor {name} has unsupported dtype {info['dtype']}")
     start, end = info["data_offsets"]
-    arr = np.frombuffer(raw[base + start: base + end], dtype=dtype)
-    out[name] = arr.reshape(info["shape"]).astype(np.float32 if arr.dtype.kind == "f" else arr.dtype)
+    shape = tuple(info["shape"])
+    itemsize = np.dtype(dtype).itemsize
+    if not 0 <= start <= end <= len(raw) - base or end - start != itemsize * int(np.prod(shape, dtype=np.int64)):
+      raise ValueError(f"{path}: tensor {name} has data_offsets {info['data_offsets']} that do not fit "
+                       f"shape {list(shape)} of {info['dtype']} (file truncated?)")
+    arr = np.frombuffer(raw, dtype=dtype, count=(end - start) // itemsize, offset=base + start).reshape(shape)
+    if info["dtype"] == "BF16":
+      arr = _bf16_to_f32(arr)
+    out[name] = arr.astype(np.float32) if arr.dtype.kind == "f" else arr.astype(arr.dtype.newbyteorder("="))
   return out
 
 
@@ -64,7 +79,13 @@ def read_state_dict(path: str) -> dict:
   sd = torch.load(path, map_location="cpu", weights_only=True)
   if isinstance(sd, dict) and "state_dict" in sd:
     sd = sd["state_dict"]
-  return {k: v.detach().cpu().numpy() for k, v in sd.items()}
+  out = {}
+  for k, v in sd.items():
+    if not isinstance(v, torch.Tensor):
+      continue  # e.g. metadata stored next to the tensors
+    v = v.detach().cpu()
+    out[k] = (v.float() if v.is_floating_point() else v).numpy()  # bf16/f16 -> f32 (numpy has no bf16)
+  return out
 
 
 def _flax_name(torch_key: str):
@@ -93,12 +114,17 @@ def _flax_name(torch_key: str):
 def load_resnet18_into(variables: dict, path: str, backbones) -> dict:
   """Returns `variables` with every listed backbone's ResNet-18 parameters/statistics from `path`.
 
+  Backbones the model lacks (e.g. depth in a camera-only model) are skipped; none present is an error.
   Every conv and BatchNorm of our backbone must be present in the file with a matching shape; a
   missing key or shape mismatch (e.g. a width multiplier other than 64) raises a one-line ValueError.
   """
   sd = read_state_dict(path)
   variables = flax.core.unfreeze(jax_to_numpy(variables))
-  for backbone in backbones:
+  present = [b for b in backbones if b in variables.get("params", {})]
+  if not present:
+    raise ValueError(f"{path}: none of the backbones {tuple(backbones)} is in the model (its params have "
+                     f"{sorted(variables.get('params', {}))})")
+  for backbone in present:
     filled = set()
     for key, value in sd.items():
       target = _flax_name(key)
@@ -110,12 +136,18 @@ def load_resnet18_into(variables: dict, path: str, backbones) -> dict:
         node = None if node is None else node.get(name)
       if node is None:
         continue  # e.g. a block bn1/bn2 that CLN replaced
+      file_shape = tuple(value.shape)
       if sub[-1] == "kernel":
+        if value.ndim != 4:
+          raise ValueError(f"{path}: {key} has shape {file_shape}, expected a 4-d conv weight (O, I, kh, kw)")
         value = np.transpose(value, (2, 3, 1, 0))
       have = node[sub[-1]]
       if tuple(have.shape) != tuple(value.shape):
-        raise ValueError(f"{path}: {key} has shape {tuple(value.shape)}, the model's {backbone}/"
-                         f"{'/'.join(sub)} needs {tuple(have.shape)} (is model.resnet_width 64?)")
+        ours = tuple(have.shape)
+        if sub[-1] == "kernel":  # say it in the file's (O, I, kh, kw) layout too
+          ours = f"{ours} (kh, kw, I, O), i.e. {(ours[3], ours[2], ours[0], ours[1])} in torch layout"
+        raise ValueError(f"{path}: {key} has shape {file_shape}, the model's {backbone}/"
+                         f"{'/'.join(sub)} needs {ours} (is model.resnet_width 64?)")
       node[sub[-1]] = np.asarray(value, have.dtype)
       filled.add((collection,) + sub)
     for collection in ("params", "batch_stats"):
