@@ -476,7 +476,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
 
   # 5. Test: the best checkpoint on the test views.
   results = {"workdir": workdir, "steps": int(state.step), "train_time_s": train_time,
-             "samples_per_s": (int(state.step) - start) * t.batch_size / max(train_time, 1e-9)}
+             "samples_per_s": (int(state.step) - start) * t.batch_size / max(train_time, 1e-9),
+             "train_step_compilations": int(train_step._cache_size())}
   if ckpts.best_step() is not None or ckpts.latest_step() is not None:
     best_vars, meta, best_step = checkpointing.restore_model(workdir, state.model_variables())
     pred = predict(eval_step, best_vars, splits["test"], t.eval_batch_size)

@@ -7,6 +7,14 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
+
+# A persistent XLA compilation cache for the whole test session (and the bin/* subprocesses the tests
+# start, which inherit the environment): the same tiny model is compiled by many tests, and a cache hit
+# turns a ~15 s CPU compile into ~1 s. Set before jax is imported anywhere.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "flexloc-jax-test-xla-cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 
 import cv2
 import h5py

@@ -1,0 +1,135 @@
+"""bin/train end to end at tiny size: checkpoints, restore, loss decrease, exact resume, dropout draws."""
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from flexloc_jax import checkpointing
+from flexloc_jax import config as config_lib
+from flexloc_jax import models, train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+  from flexloc_jax.data import simulate
+  root = str(tmp_path_factory.mktemp("sim") / "tiny")
+  simulate.simulate_dataset(root, preset="tiny", seed=3, progress=False)
+  return root
+
+
+def _config(root, cond="condconv", **train_overrides):
+  cfg = config_lib.get_config(cond, "tiny")
+  cfg.data.root = root
+  cfg.data.simulate_if_missing = False
+  for k, v in train_overrides.items():
+    setattr(cfg.train, k, v)
+  return cfg
+
+
+def _fixed_loss(cfg, variables, root):
+  """Eval-mode loss (all modalities) over the first training frames: independent of dropout draws."""
+  model = models.build_model(cfg)
+  split = train.open_splits(cfg, root, ("train",))["train"]
+  batch = train.to_device(split.get(np.arange(32)))
+  outputs = model.apply(variables, {k: batch[k] for k in model.spec.modalities}, batch["pose7"],
+                        batch["modality_mask"], train=False)
+  loss, _ = models.training_loss(model.spec, outputs, batch, batch["modality_mask"], batch["valid"], 0.05)
+  return float(loss)
+
+
+def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
+  cfg = _config(tiny_root, num_steps=12, eval_every=6, log_every=3)
+  cfg.pretrain.steps = 2
+  cfg.model.resnet_frozen_stages = 1
+  workdir = str(tmp_path / "run")
+  results = train.train_and_evaluate(cfg, workdir)
+  assert results["steps"] == 12 and np.isfinite(results["test"]["mean_dist_cm"])
+  assert results["train_step_compilations"] == 1  # varying dropout draws and masks never retrace
+  for name in ("config.json", "metrics.jsonl", "results.json", "pretrain/audio.msgpack", "pretrain/radar.msgpack"):
+    assert os.path.exists(os.path.join(workdir, name)), name
+  assert sorted(os.listdir(os.path.join(workdir, "checkpoints"))) == ["12", "6"]
+  rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
+  assert {"train", "val"} <= {r["kind"] for r in rows}
+  assert all(np.isfinite(r["grad_norm"]) and np.isfinite(r["param_norm"]) for r in rows if r["kind"] == "train")
+  # Restore the model alone and check it learned: fixed-batch loss below the initial model's.
+  model = models.build_model(cfg)
+  init = models.init_variables(model, jax.random.key(cfg.seed), cfg)
+  restored, meta, step = checkpointing.restore_model(workdir, init)
+  assert step in (6, 12) and meta["config"]["model"]["conditioning"] == "condconv"
+  latest, _, _ = checkpointing.restore_model(workdir, init, which="latest")
+  assert _fixed_loss(cfg, latest, tiny_root) < _fixed_loss(cfg, init, tiny_root)
+  # Frozen stages (stem + layer1) never change; layer2 onwards trains. The audio backbone was replaced by
+  # its pretrained weights, so it differs from the init too.
+  for bb in ("camera_backbone", "depth_backbone"):
+    a, b = init["params"][bb], latest["params"][bb]
+    np.testing.assert_array_equal(a["conv1"]["kernel"], b["conv1"]["kernel"])
+    np.testing.assert_array_equal(a["layer1_1"]["conv2"]["kernel"], b["layer1_1"]["conv2"]["kernel"])
+    assert not np.array_equal(a["layer2_0"]["conv1"]["kernel"], b["layer2_0"]["conv1"]["kernel"])
+  pre = models.count_params(latest["params"]["audio_backbone"])
+  assert pre > 0 and not np.array_equal(init["params"]["audio_backbone"]["enc"]["pos"],
+                                        latest["params"]["audio_backbone"]["enc"]["pos"])
+
+
+def test_resume_is_exact(tiny_root, tmp_path):
+  k = 3
+  straight = str(tmp_path / "straight")
+  split_run = str(tmp_path / "split")
+  cfg2 = _config(tiny_root, num_steps=2 * k, eval_every=k, log_every=k)
+  cfg2.pretrain.enabled = False
+  train.train_and_evaluate(cfg2, straight)
+  cfg1 = _config(tiny_root, num_steps=k, eval_every=k, log_every=k)
+  cfg1.pretrain.enabled = False
+  train.train_and_evaluate(cfg1, split_run)       # stop after k steps
+  train.train_and_evaluate(cfg2, split_run)       # the same command with 2k steps resumes at k
+  model = models.build_model(cfg2)
+  init = models.init_variables(model, jax.random.key(0), cfg2)
+  tx = train.make_optimizer(cfg2, init["params"], model.spec)
+  abstract_opt = {"step": jnp.int32(0), "opt_state": tx.init(init["params"])}
+  a = checkpointing.Checkpoints(straight)
+  b = checkpointing.Checkpoints(split_run)
+  ma, oa, da, _ = a.restore(init, abstract_opt)
+  mb, ob, db, _ = b.restore(init, abstract_opt)
+  assert da == db                                   # the same data position (epoch, samples served)
+  assert int(oa["step"]) == int(ob["step"]) == 2 * k
+  for x, y in zip(jax.tree.leaves((ma, oa)), jax.tree.leaves((mb, ob))):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+  a.close()
+  b.close()
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_root, tmp_path):
+  cfg = _config(tiny_root, num_steps=8, eval_every=2, log_every=2, fault_nan_step=5)
+  cfg.pretrain.enabled = False
+  workdir = str(tmp_path / "nan")
+  with pytest.raises(FloatingPointError, match="step 5: non-finite loss"):
+    train.train_and_evaluate(cfg, workdir)
+  assert sorted(os.listdir(os.path.join(workdir, "checkpoints"))) == ["2", "4"]
+
+
+@pytest.mark.parametrize("rows", [1, 4000])
+def test_modality_dropout_draws_uniform_non_empty_subsets(rows):
+  keep = np.asarray(jax.jit(train.draw_modality_keep, static_argnums=(1, 2, 3))(jax.random.key(0), rows, 4, 0.5))
+  assert keep.shape == (rows, 4) and keep.any(axis=1).all()
+  if rows > 1:
+    codes = keep @ (1 << np.arange(4))
+    counts = np.bincount(codes, minlength=16)[1:]
+    assert counts.min() > 0.7 * rows / 15 and counts.max() < 1.3 * rows / 15  # 15 subsets, uniform
+
+
+def test_bin_train_rejects_bad_config_before_compute(tmp_path):
+  cmd = [sys.executable, os.path.join(ROOT, "bin", "train"), f"--config={ROOT}/configs/cln.py:tiny",
+         f"--workdir={tmp_path / 'w'}"]
+  env = dict(os.environ, PYTHONPATH=ROOT)
+  bad_key = subprocess.run(cmd + ["--config.train.lerning_rate=1"], capture_output=True, text=True, env=env)
+  assert bad_key.returncode != 0 and "unknown config key" in bad_key.stderr
+  no_data = subprocess.run(cmd + [f"--config.data.root={tmp_path / 'none'}", "--config.data.simulate_if_missing=False"],
+                           capture_output=True, text=True, env=env)
+  assert no_data.returncode == 1 and no_data.stderr.strip().startswith("error: config.data.root")
+  assert len(no_data.stderr.strip().splitlines()) == 1
