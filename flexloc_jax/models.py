@@ -76,9 +76,9 @@ class ModelSpec:
   @classmethod
   def from_config(cls, config) -> "ModelSpec":
     m = config.model
-    if m.conditioning not in CONDITIONINGS:
-      raise ValueError(f"config.model.conditioning: {m.conditioning!r} is not an early-fusion conditioning; "
-                       f"expected one of {CONDITIONINGS}")
+    if m.conditioning not in CONDITIONINGS + ("late",):
+      raise ValueError(f"config.model.conditioning: {m.conditioning!r} is not a known conditioning; "
+                       f"expected one of {CONDITIONINGS + ('late',)}")
     unknown = set(config.data.modalities) - {"camera", "depth", "audio", "radar"}
     if unknown:
       raise ValueError(f"config.data.modalities: unknown {sorted(unknown)}; expected camera/depth/audio/radar")
@@ -182,8 +182,13 @@ class FlexLoc(nn.Module):
 
 
 def build_model(config) -> FlexLoc:
-  """The FlexLoc model for `config` (an ml_collections ConfigDict from configs/*.py)."""
-  return FlexLoc(ModelSpec.from_config(config))
+  """The FlexLoc model for `config` (an ml_collections ConfigDict from configs/*.py); the late-fusion
+  baseline (`flexloc_jax.late.LateFusion`, same call signature) for conditioning 'late'."""
+  spec = ModelSpec.from_config(config)
+  if spec.conditioning == "late":
+    from flexloc_jax import late
+    return late.LateFusion(spec, mean_scale_cm=tuple(float(v) for v in config.model.late_mean_scale_cm))
+  return FlexLoc(spec)
 
 
 def dummy_inputs(config, batch_size: int = 1, dtype=jnp.float32):
@@ -254,12 +259,18 @@ def gaussian_loss(mean, cov, target, weight, mse_weight):
 
 def training_loss(spec, outputs, batch, modality_mask, weight, mse_weight):
   """The training loss of a model's raw `outputs` on `batch` -> (loss, {term: value})."""
+  if spec.conditioning == "late":
+    from flexloc_jax import late
+    return late.training_loss(outputs, batch, modality_mask, weight, mse_weight)
   mean, cov = outputs
   return gaussian_loss(mean, cov, batch["target"], weight, mse_weight)
 
 
 def global_gaussian(spec, outputs, batch, modality_mask):
   """A model's raw `outputs` -> the per-frame global Gaussian (mean (B, 2), cov (B, 2, 2)) in cm."""
+  if spec.conditioning == "late":
+    from flexloc_jax import late
+    return late.global_gaussian(outputs, batch, modality_mask)
   return outputs
 
 

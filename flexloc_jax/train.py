@@ -479,13 +479,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
              "samples_per_s": (int(state.step) - start) * t.batch_size / max(train_time, 1e-9),
              "train_step_compilations": int(train_step._cache_size())}
   if ckpts.best_step() is not None or ckpts.latest_step() is not None:
-    best_vars, meta, best_step = checkpointing.restore_model(workdir, state.model_variables())
-    pred = predict(eval_step, best_vars, splits["test"], t.eval_batch_size)
-    results.update(best_step=best_step, test=distance_metrics(pred),
-                   test_per_view=per_view_distance(pred, splits["test"].view_names))
-    log(f"test (best checkpoint, step {best_step}): mean {results['test']['mean_dist_cm']:.2f} cm over "
-        f"{results['test']['frames']} frames; per view " +
-        ", ".join(f"{k} {v:.1f}" for k, v in results["test_per_view"].items()))
+    from flexloc_jax import evaluate  # Same code as bin/evaluate (late fusion adds its Kalman number).
+    results.update(evaluate.final_test(model, config, workdir, splits["test"], state.model_variables()))
   ckpts.close()
   with open(os.path.join(workdir, "results.json"), "w") as fh:
     json.dump(results, fh, indent=2)
