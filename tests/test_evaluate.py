@@ -1,0 +1,282 @@
+"""bin/evaluate: metrics vs hand computations, coverage calibration, aggregation, and end to end runs."""
+import csv
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from flexloc_jax import config as config_lib
+from flexloc_jax import evaluate
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OUTPUTS = ("report.md", "report.json", "cdf.png", "cdf.csv", "predictions.csv", "summary.json", "trajectory.png")
+
+
+# ------------------------------------------------------------------------------------------ metrics
+
+
+def test_error_stats_match_a_hand_computation():
+  target = np.zeros((4, 2))
+  mean = np.array([[0.0, 0.0], [3.0, 4.0], [6.0, 8.0], [-5.0, 12.0]])   # errors 0, 5, 10, 13
+  cov = np.tile(np.eye(2), (4, 1, 1))
+  cov[3] = [[4.0, 0.0], [0.0, 9.0]]
+  s = evaluate.error_stats(evaluate.frame_metrics(mean, cov, target))
+  assert s["frames"] == 4
+  assert s["mean_cm"] == pytest.approx((0 + 5 + 10 + 13) / 4)
+  assert s["std_cm"] == pytest.approx(math.sqrt(((0 - 7) ** 2 + (5 - 7) ** 2 + (10 - 7) ** 2 + (13 - 7) ** 2) / 4))
+  assert s["median_cm"] == pytest.approx(7.5)
+  assert s["p90_cm"] == pytest.approx(10 + 0.7 * 3)  # linear interpolation at rank 0.9 * 3 = 2.7
+  # Mahalanobis^2: 0, 25, 100, 25/4 + 144/9 = 22.25; NLL = maha^2 / 2 + log(det) / 2 + log(2 pi).
+  nll = [0.0, 12.5, 50.0, 22.25 / 2 + math.log(36.0) / 2]
+  assert s["nll"] == pytest.approx(np.mean(nll) + math.log(2 * math.pi))
+  assert s["coverage_1sigma"] == pytest.approx(0.25) and s["coverage_2sigma"] == pytest.approx(0.25)
+
+
+def test_view_average_and_seed_aggregation():
+  target = np.zeros((5, 2))
+  mean = np.array([[1.0, 0], [3.0, 0], [0, 2.0], [0, 4.0], [0, 6.0]])
+  cov = np.tile(np.eye(2), (5, 1, 1))
+  view = np.array([0, 0, 1, 1, 1])
+  s = evaluate.per_view_stats(evaluate.frame_metrics(mean, cov, target), view, ["a", "b"])
+  assert s["views"]["a"]["mean_cm"] == pytest.approx(2.0) and s["views"]["b"]["mean_cm"] == pytest.approx(4.0)
+  assert s["view_average_cm"] == pytest.approx(3.0)      # mean of the view means ...
+  assert s["overall"]["mean_cm"] == pytest.approx(16 / 5)  # ... not of the pooled frames
+  s2 = evaluate.per_view_stats(evaluate.frame_metrics(mean * 2, cov, target), view, ["a", "b"])
+  agg = evaluate.aggregate([s, s2])
+  assert agg["views"]["a"]["mean_cm"]["mean"] == pytest.approx(3.0)
+  assert agg["views"]["a"]["mean_cm"]["std"] == pytest.approx(math.sqrt(2.0))  # sample std of (2, 4)
+  assert agg["view_average_cm"]["mean"] == pytest.approx(4.5)
+  assert evaluate.mean_std([7.0])["std"] is None
+
+
+def test_coverage_is_calibrated_on_samples_from_the_predicted_gaussians():
+  np.testing.assert_allclose(evaluate.COVERAGE_CHI2, chi2.ppf(evaluate.COVERAGE_P, 2), rtol=1e-9)
+  np.testing.assert_allclose(evaluate.COVERAGE_P, [0.682689492, 0.954499736], rtol=1e-8)
+  rng = np.random.default_rng(0)
+  f = 40_000
+  a = rng.normal(size=(f, 2, 2)) * rng.uniform(1, 40, (f, 1, 1))
+  cov = a @ np.swapaxes(a, -1, -2) + 0.5 * np.eye(2)
+  mean = rng.uniform(-200, 200, (f, 2))
+  gt = mean + np.einsum("fij,fj->fi", np.linalg.cholesky(cov), rng.normal(size=(f, 2)))
+  s = evaluate.error_stats(evaluate.frame_metrics(mean, cov, gt))
+  assert s["coverage_1sigma"] == pytest.approx(0.6827, abs=0.01)
+  assert s["coverage_2sigma"] == pytest.approx(0.9545, abs=0.005)
+  # An over-confident model (covariance / 4) covers far less.
+  s = evaluate.error_stats(evaluate.frame_metrics(mean, cov / 4, gt))
+  assert s["coverage_1sigma"] < 0.35
+
+
+def test_modality_subsets():
+  names = [n for n, _ in evaluate.modality_subsets(("camera", "depth", "audio", "radar"))]
+  assert names == ["all", "camera only", "depth only", "audio only", "mmWave only", "all but camera"]
+  keep = dict(evaluate.modality_subsets(("camera", "depth", "audio", "radar")))
+  np.testing.assert_array_equal(keep["all but camera"], [False, True, True, True])
+
+
+def test_load_config_restores_tuples_and_defaults(tmp_path):
+  cfg = config_lib.get_config("cln", "tiny")
+  cfg.model.token_dim = 48
+  saved = json.loads(cfg.to_json())
+  del saved["model"]["kernel_size"]         # A key added after the run: keeps its default.
+  saved["model"]["retired_field"] = 1       # A key removed since: ignored.
+  (tmp_path / "config.json").write_text(json.dumps(saved))
+  got = evaluate.load_config(str(tmp_path))
+  assert got.model.token_dim == 48 and got.model.kernel_size == cfg.model.kernel_size
+  assert isinstance(got.data.modalities, tuple) and isinstance(got.data.camera_hw, tuple)
+  assert got.to_dict() == cfg.to_dict()
+
+
+# ------------------------------------------------------------------------------------------ end to end
+
+
+def _bin(name, *args, timeout=300):
+  env = dict(os.environ, PYTHONPATH=ROOT)
+  return subprocess.run([sys.executable, os.path.join(ROOT, "bin", name), *args], capture_output=True,
+                        text=True, env=env, timeout=timeout, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+  """(base dir, a tiny simulated dataset under it)."""
+  from flexloc_jax.data import simulate
+  base = tmp_path_factory.mktemp("evaluate")
+  data = str(base / "data")
+  simulate.simulate_dataset(data, preset="tiny", seed=0, progress=False)
+  return base, data
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_data):
+  """Two trained workdirs (condconv, 2 seeds: 3 steps each, no pretraining) on the tiny dataset."""
+  from flexloc_jax import train
+  base, data = tiny_data
+  workdirs = []
+  for seed in (0, 1):
+    cfg = config_lib.get_config("condconv", "tiny")
+    cfg.data.root = data
+    cfg.seed = seed
+    cfg.train.num_steps = 3
+    cfg.train.eval_every = 3
+    cfg.pretrain.enabled = False
+    workdir = str(base / f"condconv-s{seed}")
+    results = train.train_and_evaluate(cfg, workdir)
+    assert np.isfinite(results["test"]["mean_dist_cm"]) and set(results["test_per_view"]) == {"test00", "test01"}
+    workdirs.append(workdir)
+  return base, data, workdirs
+
+
+def test_bin_evaluate_end_to_end(trained):
+  base, data, workdirs = trained
+  out = str(base / "eval")
+  proc = _bin("evaluate", *[f"--workdir={w}" for w in workdirs], f"--out={out}", "--smooth")
+  assert proc.returncode == 0, proc.stderr
+  for name in OUTPUTS:
+    assert os.path.getsize(os.path.join(out, name)) > 0, name
+  for png in ("cdf.png", "trajectory.png"):
+    img = cv2.imread(os.path.join(out, png))
+    assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+  report = json.load(open(os.path.join(out, "report.json")))
+  assert [r["seed"] for r in report["runs"]] == [0, 1]
+  assert set(report["aggregate"]) == {"frame", "kalman"} and report["headline"] == "frame"
+  agg = report["aggregate"]["frame"]
+  assert set(agg["views"]) == {"test00", "test01"} and agg["overall"]["frames"]["mean"] == 48
+  for key in ("mean_cm", "std_cm", "median_cm", "p90_cm", "nll", "coverage_1sigma", "coverage_2sigma"):
+    assert np.isfinite(agg["overall"][key]["mean"]) and agg["overall"][key]["std"] is not None
+  assert set(report["modality_subsets"]) == {"all", "camera only", "depth only", "audio only", "mmWave only",
+                                             "all but camera"}
+  avail = report["availability"]["test00"]
+  assert avail["frames"] == 24 and set(avail["frames_with_modality"]) == {"camera", "depth", "audio", "radar"}
+  # predictions.csv: every frame of each run and estimator; its errors give report.json's per-view means.
+  rows = list(csv.DictReader(open(os.path.join(out, "predictions.csv"))))
+  assert len(rows) == 2 * 2 * 48
+  for run in report["runs"]:
+    for view in ("test00", "test01"):
+      err = [float(r["error_cm"]) for r in rows
+             if r["run"] == run["label"] and r["estimator"] == "frame" and r["view"] == view]
+      pred = np.array([[float(r[k]) for k in ("pred_x_cm", "pred_z_cm", "gt_x_cm", "gt_z_cm")] for r in rows
+                       if r["run"] == run["label"] and r["estimator"] == "frame" and r["view"] == view])
+      np.testing.assert_allclose(err, np.linalg.norm(pred[:, :2] - pred[:, 2:], axis=1), atol=2e-3)
+      assert np.mean(err) == pytest.approx(run["estimators"]["frame"]["views"][view]["mean_cm"], abs=1e-3)
+  cdf = list(csv.DictReader(open(os.path.join(out, "cdf.csv"))))
+  assert len(cdf) == 2 * 2 * 48 and float(cdf[47]["cdf"]) == pytest.approx(1.0)
+  md = open(os.path.join(out, "report.md")).read()
+  assert "| test00 | test01 | average |" in md and "Modality subsets" in md
+  # summary.json: the same MAC count as bin/summary for the same config, and the overhead arithmetic.
+  summary = json.load(open(os.path.join(out, "summary.json")))
+  proc = _bin("summary", "--config=configs/condconv.py:tiny")
+  assert proc.returncode == 0, proc.stderr
+  printed = json.loads(proc.stdout)
+  assert summary["variant"]["macs_per_sample"] == printed["macs_per_sample"]
+  assert summary["variant"]["params"] == printed["params"]
+  assert summary["variant"]["conditioning_params"] == printed["conditioning_params"] > 0
+  assert summary["unconditioned"]["conditioning"] == "none"
+  assert summary["overhead"]["extra_params"] == summary["variant"]["params"] - summary["unconditioned"]["params"]
+
+
+def _one_line_error(proc, *needles):
+  assert proc.returncode != 0
+  lines = proc.stderr.strip().splitlines()
+  assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+  for needle in needles:
+    assert needle in lines[0], lines[0]
+
+
+def test_bin_evaluate_errors(trained, tmp_path):
+  base, data, workdirs = trained
+  # The binary: one line, non-zero exit (the other cases raise the same way inside evaluate()).
+  _one_line_error(_bin("evaluate", f"--workdir={workdirs[0]}", "--split=holdout"), "--split=holdout", "unknown split")
+  empty = tmp_path / "empty"
+  empty.mkdir()
+  shutil.copy(os.path.join(workdirs[0], "config.json"), empty / "config.json")
+  _one_line_error(_bin("evaluate", f"--workdir={empty}"), "no checkpoint")
+  with pytest.raises(FileNotFoundError, match="no such directory"):
+    evaluate.evaluate([str(tmp_path / "absent")])
+  with pytest.raises(FileNotFoundError, match="config.json: missing"):
+    evaluate.evaluate([str(tmp_path)])
+  # A config that does not match the checkpoint: other widths, or another conditioning.
+  for key, value, needle in (("token_dim", 16, "shape"), ("conditioning", "none", "the config's model lacks")):
+    bad = tmp_path / f"bad-{key}"
+    shutil.copytree(workdirs[0], bad, ignore=shutil.ignore_patterns("eval"))
+    cfg = json.load(open(bad / "config.json"))
+    cfg["model"][key] = value
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match=needle):
+      evaluate.evaluate([str(bad)])
+  # Workdirs of different variants are not aggregated.
+  runs = [evaluate.load_run(workdirs[0]), evaluate.load_run(workdirs[1])]
+  runs[1].config.model.num_kernels = 5
+  with pytest.raises(ValueError, match="config.model.num_kernels = 5 differs"):
+    evaluate.check_same_variant(runs)
+
+
+def _untrained_late_workdir(workdir, data):
+  """A late-fusion workdir holding its init variables as the best checkpoint (no training: fast)."""
+  import jax
+  from flexloc_jax import checkpointing, models
+  cfg = config_lib.get_config("late", "tiny")
+  cfg.data.root = data
+  model = models.build_model(cfg)
+  variables = models.init_variables(model, jax.random.key(0), cfg)
+  os.makedirs(workdir)
+  with open(os.path.join(workdir, "config.json"), "w") as fh:
+    fh.write(cfg.to_json())
+  ckpts = checkpointing.Checkpoints(workdir)
+  ckpts.save(1, variables, {"step": np.int32(1)}, {}, {"step": 1}, best=True)
+  ckpts.close()
+  return cfg, model, variables
+
+
+def test_late_fusion_evaluates_with_its_kalman_filter(trained):
+  """The late-fusion baseline goes through the same evaluation; its headline is the Kalman filter."""
+  from flexloc_jax import train
+  base, data, _ = trained
+  workdir = str(base / "late-init")
+  cfg, model, variables = _untrained_late_workdir(workdir, data)
+  doc = evaluate.evaluate([workdir], with_summary=False)
+  out = os.path.join(workdir, "eval")
+  for name in OUTPUTS:
+    if name != "summary.json":
+      assert os.path.getsize(os.path.join(out, name)) > 0, name
+  assert cv2.imread(os.path.join(out, "trajectory.png")) is not None
+  assert doc["headline"] == "kalman" and set(doc["aggregate"]) == {"frame", "kalman"}
+  assert doc["variant"]["conditioning"] == "late"
+  # bin/train's final stage gives the same numbers.
+  test = train.open_splits(cfg, data, ("test",))["test"]
+  results = evaluate.final_test(model, cfg, workdir, test, variables)
+  run = doc["runs"][0]["estimators"]
+  assert run["frame"]["view_average_cm"] == pytest.approx(np.mean(list(results["test_per_view"].values())), rel=1e-5)
+  assert run["kalman"]["view_average_cm"] == pytest.approx(
+      np.mean(list(results["test_kalman_per_view"].values())), rel=1e-5)
+
+
+@pytest.mark.slow
+def test_late_fusion_trains_and_evaluates(tiny_data):
+  """configs/late.py through bin/train's function (with pretraining) and the same evaluation."""
+  from flexloc_jax import train
+  base, data = tiny_data
+  cfg = config_lib.get_config("late", "tiny")
+  cfg.data.root = data
+  cfg.train.num_steps = 2
+  cfg.train.eval_every = 2
+  cfg.pretrain.steps = 2
+  workdir = str(base / "late")
+  results = train.train_and_evaluate(cfg, workdir)
+  assert np.isfinite(results["test"]["mean_dist_cm"]) and np.isfinite(results["test_kalman"]["mean_dist_cm"])
+  doc = evaluate.evaluate([workdir], with_summary=False)
+  out = os.path.join(workdir, "eval")
+  for name in OUTPUTS:
+    if name != "summary.json":
+      assert os.path.getsize(os.path.join(out, name)) > 0, name
+  assert doc["headline"] == "kalman" and set(doc["aggregate"]) == {"frame", "kalman"}
+  assert doc["runs"][0]["estimators"]["frame"]["view_average_cm"] == pytest.approx(
+      np.mean(list(results["test_per_view"].values())), rel=1e-4)
+  assert doc["runs"][0]["estimators"]["kalman"]["view_average_cm"] == pytest.approx(
+      np.mean(list(results["test_kalman_per_view"].values())), rel=1e-4)
+  assert cv2.imread(os.path.join(out, "trajectory.png")) is not None
