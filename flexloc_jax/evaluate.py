@@ -409,6 +409,11 @@ def write_trajectory(path: str, frames: dict, est: dict, view_id: int, view_name
     ax.arrow(pos[k, 0], pos[k, 2], 0.5 * fwd[0], 0.5 * fwd[2], width=0.03, color=f"C{k + 4}")
     ax.text(pos[k, 0] - 0.35 * fwd[0], pos[k, 2] - 0.35 * fwd[2], f"node {k + 1}\n{pos[k, 1]:.2f} m high",
             ha="center", va="center", fontsize=7, color=f"C{k + 4}")
+  ax.plot(gt[0, 0], gt[0, 1], "o", color="k", ms=5, label="start")
+  pts = np.concatenate([gt, mean[rows] / 100, pos[:, [0, 2]]])
+  lo, hi = pts.min(0) - 0.6, pts.max(0) + 0.6                         # room for the node labels
+  ax.set_xlim(lo[0], hi[0])
+  ax.set_ylim(lo[1], hi[1])
   ax.set_aspect("equal")
   ax.invert_yaxis()  # Right-handed with y up: seen from above, +z points down the page when +x points right.
   ax.set_xlabel("x (m)")
