@@ -560,9 +560,13 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   check_same_variant(runs)
   config = runs[0].config
   out_dir = os.path.abspath(out_dir or os.path.join(runs[0].workdir, "eval"))
-  os.makedirs(out_dir, exist_ok=True)
   split_data = open_eval_split(config, split, data_root)
   view_names = split_data.view_names
+  view_id = None
+  if trajectory_view is not None:
+    if trajectory_view not in view_names:
+      raise ValueError(f"--trajectory_view={trajectory_view}: not a view of {split} ({', '.join(view_names)})")
+    view_id = view_names.index(trajectory_view)
   modalities = tuple(config.data.modalities)
   subsets = modality_subsets(modalities)
   bs = int(batch_size or config.train.eval_batch_size)
@@ -634,6 +638,7 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   }
 
   # 5. Outputs.
+  os.makedirs(out_dir, exist_ok=True)
   if with_summary:
     log("evaluate: model summary (params, MACs) of the variant and of the unconditioned model")
     doc["summary"] = model_summary(config)
@@ -659,12 +664,8 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
               "cov_xz", "cov_zz", "gt_x_cm", "gt_z_cm", "error_cm"), pred_rows)
   write_cdf(out_dir, cdf_input)
   run0, frames0, est0 = first
-  if trajectory_view is None:
+  if view_id is None:
     view_id = int(np.unique(frames0["view"])[0])
-  elif trajectory_view in view_names:
-    view_id = view_names.index(trajectory_view)
-  else:
-    raise ValueError(f"--trajectory_view={trajectory_view}: not a view of {split} ({', '.join(view_names)})")
   write_trajectory(os.path.join(out_dir, "trajectory.png"), frames0, est0, view_id, view_names[view_id],
                    f"{config.model.conditioning} ({config.size}), {_run_label(run0, runs)} seed {run0.seed}")
   agg = doc["aggregate"][headline]
