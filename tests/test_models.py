@@ -17,6 +17,7 @@ from flexloc_jax.nn import heads
 
 VARIANTS = ("none", "condconv", "cln", "condconv+cln", "pose_token", "cross_attention")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+B = 3  # One batch size for every forward here, so each variant's jitted forward compiles once.
 
 
 def _param_counts(conditioning, size="paper"):
@@ -38,7 +39,7 @@ def test_paper_size_parameter_arithmetic():
   assert early == 27_227_526 + 65_792 - 257
 
 
-def _random_batch(cfg, b=2, seed=0):
+def _random_batch(cfg, b=B, seed=0):
   rng = np.random.default_rng(seed)
   inputs, pose, mask = models.dummy_inputs(cfg, b)
   inputs = {k: jnp.asarray(rng.uniform(0, 255, v.shape).astype(np.uint8)) if k in ("camera", "depth")
@@ -57,6 +58,21 @@ class _Lazy(dict):
     return self[cond]
 
 
+_FORWARDS = {}
+
+
+def _forward(model, train=False):
+  """A jitted apply per (model, train): eager apply would compile each of hundreds of ops separately."""
+  key = (model, train)
+  if key not in _FORWARDS:
+    def fwd(variables, inputs, pose, mask, rng):
+      out, _ = model.apply(variables, inputs, pose, mask, train=train, rngs={"dropout": rng},
+                           mutable=["batch_stats"])
+      return out
+    _FORWARDS[key] = jax.jit(fwd)
+  return _FORWARDS[key]
+
+
 @pytest.fixture(scope="module")
 def tiny():
   return _Lazy()
@@ -66,8 +82,8 @@ def tiny():
 def test_outputs_are_valid_gaussians(tiny, cond):
   cfg, model, variables = tiny[cond]
   inputs, pose, mask = _random_batch(cfg)
-  mean, cov = model.apply(variables, inputs, pose, mask, train=False)
-  assert mean.shape == (2, 2) and cov.shape == (2, 2, 2)
+  mean, cov = _forward(model)(variables, inputs, pose, mask, jax.random.key(0))
+  assert mean.shape == (B, 2) and cov.shape == (B, 2, 2)
   assert np.all(np.abs(mean) < cfg.model.mean_scale_cm)
   np.testing.assert_allclose(cov, np.swapaxes(cov, -1, -2), atol=1e-5)
   assert np.all(np.linalg.eigvalsh(np.asarray(cov)) >= 1.0 - 1e-4)  # L L^T + I
@@ -77,7 +93,7 @@ def test_outputs_are_valid_gaussians(tiny, cond):
 @pytest.mark.parametrize("train", [False, True])
 def test_masked_inputs_do_not_change_the_output(tiny, cond, train):
   cfg, model, variables = tiny[cond]
-  inputs, pose, mask = _random_batch(cfg, b=3)
+  inputs, pose, mask = _random_batch(cfg)
   mask = np.array(mask)
   mask[:, :, 0] = False          # camera dropped for every node
   mask[1, 2, 2] = False          # audio missing on node 3 of sample 1
@@ -88,12 +104,8 @@ def test_masked_inputs_do_not_change_the_output(tiny, cond, train):
   audio[1, 2] = np.nan           # a missing sensor may hold garbage, even NaN
   changed["audio"] = jnp.asarray(audio)
 
-  def run(x):
-    out, _ = model.apply(variables, x, pose, mask, train=train, rngs={"dropout": jax.random.key(5)},
-                         mutable=["batch_stats"])
-    return out
-
-  (m1, c1), (m2, c2) = run(inputs), run(changed)
+  forward = _forward(model, train)
+  (m1, c1), (m2, c2) = (forward(variables, x, pose, mask, jax.random.key(5)) for x in (inputs, changed))
   assert np.all(np.isfinite(m2)) and np.all(np.isfinite(c2))
   np.testing.assert_allclose(m1, m2, atol=1e-5)
   np.testing.assert_allclose(c1, c2, atol=1e-4)
@@ -106,7 +118,7 @@ def test_conditioning_is_per_sample(tiny, cond):
   inputs = {k: jnp.concatenate([v] * 3) for k, v in inputs.items()}    # three identical samples
   pose2 = jnp.concatenate([pose, pose + 0.5, pose])                     # sample 1 has another pose
   mask = jnp.concatenate([mask] * 3)
-  mean, cov = model.apply(variables, inputs, pose2, mask, train=False)
+  mean, cov = _forward(model)(variables, inputs, pose2, mask, jax.random.key(0))
   assert not np.allclose(mean[0], mean[1], atol=1e-4)
   np.testing.assert_array_equal(mean[0], mean[2])
   np.testing.assert_array_equal(cov[0], cov[2])
@@ -115,8 +127,8 @@ def test_conditioning_is_per_sample(tiny, cond):
 def test_unconditioned_model_ignores_pose(tiny):
   cfg, model, variables = tiny["none"]
   inputs, pose, mask = _random_batch(cfg)
-  m1, _ = model.apply(variables, inputs, pose, mask, train=False)
-  m2, _ = model.apply(variables, inputs, pose + 1.0, mask, train=False)
+  m1, _ = _forward(model)(variables, inputs, pose, mask, jax.random.key(0))
+  m2, _ = _forward(model)(variables, inputs, pose + 1.0, mask, jax.random.key(0))
   np.testing.assert_allclose(m1, m2, atol=1e-6)
 
 
@@ -134,14 +146,17 @@ def test_forward_compiles_once(tiny):
     forward(variables, inputs, pose, mask)
 
 
-@pytest.mark.parametrize("cond", ["none", "condconv", "cln",
-                                  pytest.param("condconv+cln", marks=pytest.mark.slow),
+# condconv+cln exercises both pose paths in one compile; the single variants are in the slow suite.
+@pytest.mark.parametrize("cond", ["condconv+cln",
+                                  pytest.param("none", marks=pytest.mark.slow),
+                                  pytest.param("condconv", marks=pytest.mark.slow),
+                                  pytest.param("cln", marks=pytest.mark.slow),
                                   pytest.param("pose_token", marks=pytest.mark.slow),
                                   pytest.param("cross_attention", marks=pytest.mark.slow)])
 def test_gradients_are_finite(tiny, cond):
   cfg, model, variables = tiny[cond]
   inputs, pose, mask = _random_batch(cfg)
-  target = jnp.array([[10.0, -20.0], [50.0, 30.0]])
+  target = jnp.array([[10.0, -20.0], [50.0, 30.0], [-80.0, 5.0]])
 
   def loss(params):
     (mean, cov), _ = model.apply({**variables, "params": params}, inputs, pose, mask, train=True,
