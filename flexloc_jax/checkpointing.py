@@ -11,6 +11,12 @@ Items are separate, so evaluation restores the model alone, never the optimizer:
 
 Orbax writes each checkpoint into a temporary directory and renames it when complete, so a checkpoint
 that was being written when the process died is never listed as the latest or the best.
+
+Devices: arrays are saved as global arrays, whatever mesh or process count holds them (with several
+processes every process calls `save`, orbax writes each shard once and the JSON items from process 0), and
+are restored straight into the shardings of the restore targets: a leaf of a target that is a jax.Array or
+a ShapeDtypeStruct with `.sharding` is read into that sharding; any other leaf (eval_shape output, numpy)
+onto this process's first device. So a run trained on 4 devices can be evaluated on 1 and resumed on 2.
 """
 from __future__ import annotations
 
@@ -18,9 +24,23 @@ import os
 from typing import Any, Optional
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 ITEMS = ("model", "opt", "data", "meta")
+
+
+def restore_targets(tree: Any) -> Any:
+  """ShapeDtypeStructs with the shardings to restore `tree`'s leaves into (see the module docstring)."""
+  default = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+  def target(x):
+    s = getattr(x, "sharding", None)
+    if not isinstance(s, jax.sharding.Sharding):
+      s = default
+    return jax.ShapeDtypeStruct(np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype, sharding=s)
+
+  return jax.tree.map(target, tree)
 
 
 def _manager(directory: str, keep: int, create: bool = True) -> ocp.CheckpointManager:
@@ -59,14 +79,16 @@ class Checkpoints:
     return self.best.latest_step()
 
   def restore(self, abstract_model, abstract_opt, *, which: str = "latest", step: Optional[int] = None):
-    """Restores (model, opt, data, meta) of `which` ('latest' or 'best') at `step` (default: newest)."""
+    """Restores (model, opt, data, meta) of `which` ('latest' or 'best') at `step` (default: newest), the
+    arrays into the shardings of the targets (restore_targets)."""
     mngr = self.latest if which == "latest" else self.best
     step = mngr.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"{mngr.directory}: no checkpoint")
     check_shapes(os.path.join(str(mngr.directory), str(step), "model"), abstract_model)
     out = mngr.restore(step, args=ocp.args.Composite(
-        model=ocp.args.StandardRestore(abstract_model), opt=ocp.args.StandardRestore(abstract_opt),
+        model=ocp.args.StandardRestore(restore_targets(abstract_model)),
+        opt=ocp.args.StandardRestore(restore_targets(abstract_opt)),
         data=ocp.args.JsonRestore(), meta=ocp.args.JsonRestore()))
     return out["model"], out["opt"], out["data"], out["meta"]
 
@@ -95,7 +117,8 @@ def restore_model(workdir: str, abstract_model: Any, *, which: str = "best") -> 
   """Restores only the model variables ({'params', 'batch_stats'}) and the metadata of a workdir.
 
   Never reads the optimizer state. `abstract_model` (e.g. `jax.eval_shape` of the init) fixes the
-  structure; a checkpoint that does not match the config raises ValueError naming the leaf. `which='best'`
+  structure (and, where its leaves carry one, the sharding to restore into: restore_targets); a checkpoint
+  that does not match the config raises ValueError naming the leaf. `which='best'`
   falls back to the latest checkpoint when no best one exists. Returns (variables, meta, step).
   """
   root = os.path.abspath(workdir)
@@ -110,7 +133,7 @@ def restore_model(workdir: str, abstract_model: Any, *, which: str = "best") -> 
       if step is None:
         continue
       check_shapes(os.path.join(directory, str(step), "model"), abstract_model)
-      out = mngr.restore(step, args=ocp.args.Composite(model=ocp.args.StandardRestore(abstract_model),
+      out = mngr.restore(step, args=ocp.args.Composite(model=ocp.args.StandardRestore(restore_targets(abstract_model)),
                                                        meta=ocp.args.JsonRestore()))
       return out["model"], out["meta"], step
     finally:

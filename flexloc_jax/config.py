@@ -113,4 +113,16 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   p.frames = 4500                    # Frames of that view used (5 min at 15 Hz).
   p.steps = {"tiny": 4, "cpu": 300, "paper": 3000}[size]  # Steps per backbone.
   p.learning_rate = 5e-4             # Adam learning rate of the stage.
+
+  # ---------------------------------------------------------------- sharding
+  # Data parallel over every device of every process (flexloc_jax/sharding.py): one jitted SPMD program over
+  # a device mesh, the batch split over all mesh axes, parameters replicated unless `param_rules` says
+  # otherwise. train.batch_size and train.eval_batch_size are global and must divide by the device count.
+  # Checkpoints do not depend on these fields: a run may resume or be evaluated on another device count.
+  s = c.sharding = ml_collections.ConfigDict()
+  s.mesh_axes = ("data",)            # Mesh axis names, from 'data' and 'fsdp'; every axis splits the batch.
+  s.mesh_shape = (-1,)               # Devices per mesh axis; one -1 takes all the remaining devices.
+  s.param_rules = "replicated"       # Parameter layout (sharding.PARAM_RULES): 'replicated', or 'fsdp' (adapter
+                                     # and fusion-encoder kernels split on their largest divisible axis).
+  s.param_axis = "data"              # Mesh axis that `param_rules` splits parameters over.
   return c

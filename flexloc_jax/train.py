@@ -10,6 +10,12 @@ Stages (each commented below where it happens):
      validation + checkpoints every `train.eval_every` steps, NaN/inf stop;
   5. test: evaluate the best checkpoint on the test views.
 
+Devices (flexloc_jax/sharding.py, config.sharding): the steps are jitted once over a mesh of every device of
+every process, with explicit in/out shardings: the batch split over the mesh, parameters and optimizer state
+replicated (or split by the config's FSDP rules). Each process reads only its rows of each global batch. Only
+process 0 writes config.json, metrics.jsonl and the progress lines; orbax writes checkpoints collectively.
+With one device this is the plain single-device program.
+
 BatchNorm, as the reference does (ARCHITECTURE_REFERENCE.md 10.6): every BatchNorm, also in the frozen
 ResNet stages, runs in training mode during training (batch statistics, running statistics updated);
 evaluation uses the running statistics. Frozen stages only stop their parameters from changing.
@@ -34,7 +40,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from flexloc_jax import checkpointing, models
+from flexloc_jax import checkpointing, models, sharding
 from flexloc_jax.nn import heads
 
 SPLITS = ("train", "val", "test")
@@ -142,10 +148,32 @@ def make_eval_step(model: models.FlexLoc) -> Callable:
   return eval_step
 
 
+STEP_KEYS = INPUT_KEYS + ("pose7", "modality_mask", "target", "valid", "node_rot", "node_pos")
+META_KEYS = ("target", "view", "frame", "timestamp", "modality_mask")  # Host columns `predict` returns.
+
+
+def host_inputs(batch: dict) -> dict:
+  """The host arrays of a batch that the steps read."""
+  return {k: v for k, v in batch.items() if k in STEP_KEYS}
+
+
 def to_device(batch: dict) -> dict:
   """Host numpy batch -> device arrays (only the keys the steps read)."""
-  keep = INPUT_KEYS + ("pose7", "modality_mask", "target", "valid", "node_rot", "node_pos")
-  return {k: jnp.asarray(v) for k, v in batch.items() if k in keep}
+  return {k: jnp.asarray(v) for k, v in host_inputs(batch).items()}
+
+
+def jit_train_step(model, config, tx, state_sharding, batch_sharding) -> Callable:
+  """`make_train_step` jitted over the mesh: state in and out with `state_sharding`, batch split with
+  `batch_sharding`, rng and metrics replicated; the input state is donated."""
+  repl = sharding.replicated(batch_sharding.mesh)
+  return jax.jit(make_train_step(model, config, tx), in_shardings=(state_sharding, batch_sharding, repl),
+                 out_shardings=(state_sharding, repl), donate_argnums=0)
+
+
+def jit_eval_step(model, variables_sharding, batch_sharding) -> Callable:
+  """`make_eval_step` jitted over the mesh; the (mean, cov) outputs are replicated, so every process has them."""
+  return jax.jit(make_eval_step(model), in_shardings=(variables_sharding, batch_sharding),
+                 out_shardings=sharding.replicated(batch_sharding.mesh))
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -191,23 +219,41 @@ class SubsetSplit:
   def __len__(self):
     return len(self.indices)
 
-  def get(self, idx):
-    return self.split.get(self.indices[np.asarray(idx)])
+  def get(self, idx, keys=None):
+    idx = self.indices[np.asarray(idx)]
+    return self.split.get(idx) if keys is None else self.split.get(idx, keys=keys)
 
 
 # ------------------------------------------------------------------------------------------ evaluation
 
 
-def predict(eval_step, variables, split, batch_size: int) -> dict:
-  """Runs `eval_step` over a whole split in frame order; returns host arrays for the valid rows."""
+def predict(eval_step, variables, split, batch_size: int, mesh=None) -> dict:
+  """Runs `eval_step` over a whole split in frame order; returns host arrays for the valid rows.
+
+  `mesh` None: host batches go to the default device (`eval_step` a plain jit). With a mesh (`eval_step`
+  from `jit_eval_step`), each process reads only its rows of each batch for the model, plus the few
+  metadata columns of the whole batch (every process returns the full predictions).
+  """
   from flexloc_jax.data import pipeline
-  out = {k: [] for k in ("mean", "cov", "target", "view", "frame", "timestamp", "modality_mask")}
-  for batch in pipeline.BatchIterator(split, batch_size, shuffle=False, drop_remainder=False):
-    mean, cov = eval_step(variables, to_device(batch))
+  out = {k: [] for k in ("mean", "cov") + META_KEYS}
+  if mesh is None:
+    batches = ((to_device(b), b) for b in pipeline.BatchIterator(split, batch_size, shuffle=False,
+                                                                 drop_remainder=False))
+  else:
+    batch_sh = sharding.batch_sharding(mesh)
+    index, count = sharding.process_shard(batch_sh, batch_size)
+    local = pipeline.BatchIterator(split, batch_size, shuffle=False, drop_remainder=False, shard_index=index,
+                                   shard_count=count)
+    meta = pipeline.BatchIterator(split, batch_size, shuffle=False, drop_remainder=False,
+                                  keys=META_KEYS) if count > 1 else None
+    batches = ((sharding.shard_batch(host_inputs(b), batch_sh, batch_size), next(meta) if meta else b)
+               for b in local)
+  for device_batch, batch in batches:
+    mean, cov = sharding.to_host(eval_step(variables, device_batch))
     v = batch["valid"]
-    out["mean"].append(np.asarray(mean)[v])
-    out["cov"].append(np.asarray(cov)[v])
-    for k in ("target", "view", "frame", "timestamp", "modality_mask"):
+    out["mean"].append(mean[v])
+    out["cov"].append(cov[v])
+    for k in META_KEYS:
       out[k].append(batch[k][v])
   return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -231,9 +277,12 @@ def per_view_distance(pred: dict, view_names) -> dict:
 class MetricWriter:
   """JSONL metrics in the workdir (appended across resumes), plus TensorBoard when tensorboardX exists."""
 
-  def __init__(self, workdir: str):
+  def __init__(self, workdir: str, active: bool = True):
     self.path = os.path.join(workdir, "metrics.jsonl")
+    self.active = active  # False on processes other than 0: they write nothing.
     self.tb = None
+    if not active:
+      return
     try:
       from tensorboardX import SummaryWriter
       self.tb = SummaryWriter(os.path.join(workdir, "tb"))
@@ -241,6 +290,8 @@ class MetricWriter:
       pass
 
   def write(self, step: int, kind: str, metrics: dict) -> None:
+    if not self.active:
+      return
     row = {"step": int(step), "kind": kind, "time": time.time(),
            **{k: (float(v) if np.ndim(v) == 0 else v) for k, v in metrics.items()}}
     with open(self.path, "a") as fh:
@@ -263,18 +314,21 @@ def _fmt_eta(seconds: float) -> str:
 
 
 def log(msg: str) -> None:
-  print(msg, file=sys.stderr, flush=True)
+  """A progress line on stderr, from process 0 only."""
+  if jax.process_count() == 1 or jax.process_index() == 0:
+    print(msg, file=sys.stderr, flush=True)
 
 
 # ------------------------------------------------------------------------------------------ pretraining
 
 
-def pretrain_backbones(config, workdir: str, train_split) -> dict:
+def pretrain_backbones(config, workdir: str, train_split, mesh=None) -> dict:
   """The paper's backbone pretraining: each transformer backbone (audio, radar) is trained alone (its
   modality only, no conditioning) on the first `pretrain.frames` frames of training view `pretrain.view`.
 
-  The result is cached as `<workdir>/pretrain/<modality>.msgpack` (written atomically), so a resumed run
-  does not pretrain again. Returns {modality: backbone params}.
+  The result is cached as `<workdir>/pretrain/<modality>.msgpack` (written atomically, by process 0), so a
+  resumed run does not pretrain again. `mesh`: data parallel as the main loop (default: every device).
+  Returns {modality: backbone params} (host arrays).
   """
   p = config.pretrain
   out = {}
@@ -297,32 +351,40 @@ def pretrain_backbones(config, workdir: str, train_split) -> dict:
     select = lambda b: {**b, "modality_mask": b["modality_mask"][..., [m_index]]}
     log(f"pretrain: {modality} backbone, {p.steps} steps on {len(idx)} frames of train view {p.view}")
     state, model, _ = _fit(cfg, subset, p.steps, select=select, seed=config.seed + 1000 + m_index,
-                           label=f"pretrain/{modality}")
-    params = jax.device_get(state.params[f"{modality}_backbone"])
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as fh:
-      fh.write(flax.serialization.msgpack_serialize(params))
-    os.replace(tmp, path)
+                           label=f"pretrain/{modality}", mesh=mesh)
+    params = sharding.to_host(state.params[f"{modality}_backbone"])
+    if sharding.is_primary():
+      os.makedirs(os.path.dirname(path), exist_ok=True)
+      tmp = f"{path}.tmp-{os.getpid()}"
+      with open(tmp, "wb") as fh:
+        fh.write(flax.serialization.msgpack_serialize(params))
+      os.replace(tmp, path)
     out[modality] = params
   return out
 
 
-def _fit(cfg, split, steps: int, *, select=lambda b: b, seed: int, label: str):
-  """A plain training loop without checkpoints (the pretraining stage)."""
+def _fit(cfg, split, steps: int, *, select=lambda b: b, seed: int, label: str, mesh=None):
+  """A plain training loop without checkpoints (the pretraining stage), data parallel over `mesh`."""
   from flexloc_jax.data import pipeline
+  mesh = sharding.make_mesh(cfg) if mesh is None else mesh
   model = models.build_model(cfg)
   variables = models.init_variables(model, jax.random.key(seed), cfg)
   tx = make_optimizer(cfg, variables["params"], model.spec)
   state = TrainState(jnp.int32(0), variables["params"], variables.get("batch_stats", {}),
                      tx.init(variables["params"]))
-  step_fn = jax.jit(make_train_step(model, cfg, tx), donate_argnums=0)
-  it = pipeline.BatchIterator(split, cfg.train.batch_size, shuffle=True, seed=seed)
+  state_sh = sharding.state_shardings(state, mesh, cfg)
+  state = sharding.put_global(state, state_sh)
+  batch_sh = sharding.batch_sharding(mesh)
+  b = cfg.train.batch_size
+  step_fn = jit_train_step(model, cfg, tx, state_sh, batch_sh)
+  shard = sharding.process_shard(batch_sh, b)
+  it = pipeline.BatchIterator(split, b, shuffle=True, seed=seed, shard_index=shard[0], shard_count=shard[1])
   base = jax.random.key(seed)
   t0 = time.time()
   metrics = {}
   for i in range(steps):
-    state, metrics = step_fn(state, to_device(select(next(it))), jax.random.fold_in(base, i))
+    batch = sharding.shard_batch(host_inputs(select(next(it))), batch_sh, b)
+    state, metrics = step_fn(state, batch, jax.random.fold_in(base, i))
     if (i + 1) % max(1, cfg.train.log_every) == 0 or i + 1 == steps:
       m = jax.device_get(metrics)
       log(f"{label} step {i + 1}/{steps} loss {m['loss']:.3f} dist {m['dist_cm']:.1f} cm "
@@ -336,7 +398,7 @@ def _fit(cfg, split, steps: int, *, select=lambda b: b, seed: int, label: str):
 def _check_workdir(workdir: str) -> None:
   """Fails before any compute when the workdir cannot be written (read-only, full disk)."""
   os.makedirs(workdir, exist_ok=True)
-  probe = os.path.join(workdir, f".write-probe-{os.getpid()}")
+  probe = os.path.join(workdir, f".write-probe-{jax.process_index()}-{os.getpid()}")
   try:
     with open(probe, "wb") as fh:
       fh.write(b"\0" * (1 << 20))  # 1 MiB: a full disk fails here, not at the first checkpoint.
@@ -379,37 +441,53 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   """Trains `config` in `workdir` (resuming from its newest checkpoint) and evaluates the best checkpoint
   on the test split. Returns the final summary (also written to `<workdir>/results.json`)."""
   validate_config(config)
+  mesh = sharding.make_mesh(config)  # Unknown mesh axis, batch not divisible by the devices: fail here.
+  primary = sharding.is_primary()
   workdir = os.path.abspath(workdir)
   _check_workdir(workdir)
-  with open(os.path.join(workdir, "config.json"), "w") as fh:
-    fh.write(config.to_json(indent=2))
+  if primary:
+    with open(os.path.join(workdir, "config.json"), "w") as fh:
+      fh.write(config.to_json(indent=2))
   t = config.train
 
-  # 1. Data.
-  root = resolve_data_root(config)
-  splits = open_splits(config, root)
+  # 1. Data. Process 0 simulates the dataset and builds the caches first; the others then find them ready.
+  if primary:
+    root = resolve_data_root(config)
+    splits = open_splits(config, root)
+  sharding.barrier("data ready")
+  if not primary:
+    root = resolve_data_root(config)
+    splits = open_splits(config, root)
   from flexloc_jax.data import pipeline
   if len(splits["train"]) < t.batch_size:
     raise ValueError(f"train split {root}/train: {len(splits['train'])} frames < batch size {t.batch_size}")
 
-  # 2. Model and optimizer.
+  # 2. Model and optimizer. The state is built on the host, identical on every process, then placed on the
+  # mesh; `batch_sh` splits every batch array's rows over all devices, this process reading its `shard`.
   model = models.build_model(config)
   variables = models.init_variables(model, jax.random.key(config.seed), config)
   tx = make_optimizer(config, variables["params"], model.spec)
   ckpts = checkpointing.Checkpoints(workdir, keep=t.keep_checkpoints)
   state = TrainState(jnp.int32(0), variables["params"], variables.get("batch_stats", {}),
                      tx.init(variables["params"]))
-  train_it = pipeline.BatchIterator(splits["train"], t.batch_size, shuffle=True, seed=config.seed)
+  state_sh = sharding.state_shardings(state, mesh, config)
+  batch_sh = sharding.batch_sharding(mesh)
+  shard = sharding.process_shard(batch_sh, t.batch_size)
+  train_it = pipeline.BatchIterator(splits["train"], t.batch_size, shuffle=True, seed=config.seed,
+                                    shard_index=shard[0], shard_count=shard[1])
   best_dist = math.inf
 
-  # 3. Resume, or start fresh (ImageNet weights and pretrained backbones only when fresh).
+  # 3. Resume, or start fresh (ImageNet weights and pretrained backbones only when fresh). Orbax restores
+  # straight into this mesh's shardings, whatever device count wrote the checkpoint.
   if ckpts.latest_step() is not None:
-    model_vars, opt, data_state, meta = ckpts.restore(state.model_variables(),
-                                                      {"step": state.step, "opt_state": state.opt_state})
-    state = TrainState(jnp.asarray(opt["step"]), model_vars["params"], model_vars["batch_stats"], opt["opt_state"])
+    model_vars, opt, data_state, meta = ckpts.restore(
+        sharding.abstract(state.model_variables(), state_sh.model_variables()),
+        sharding.abstract({"step": state.step, "opt_state": state.opt_state},
+                          {"step": state_sh.step, "opt_state": state_sh.opt_state}))
+    state = TrainState(opt["step"], model_vars["params"], model_vars["batch_stats"], opt["opt_state"])
     train_it.set_state(data_state)
     best_dist = float(meta.get("best_val_dist_cm", math.inf))
-    log(f"resume: {workdir} from step {int(state.step)}")
+    log(f"resume: {workdir} from step {int(sharding.to_host(state.step))}")
   else:
     if config.model.imagenet_weights:
       from flexloc_jax import torch_weights
@@ -419,24 +497,26 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
                             opt_state=tx.init(loaded["params"]))
       log(f"init: camera/depth ResNet-18 from {config.model.imagenet_weights}")
     if config.pretrain.enabled and t.num_steps > 0:
-      pre = pretrain_backbones(config, workdir, splits["train"])
+      pre = pretrain_backbones(config, workdir, splits["train"], mesh)
       params = flax.core.unfreeze(state.params)
       for modality, backbone in pre.items():
         params[f"{modality}_backbone"] = jax.tree.map(jnp.asarray, backbone)
       state = state.replace(params=params, opt_state=tx.init(params))
+    state = sharding.put_global(state, state_sh)
 
-  train_step = jax.jit(make_train_step(model, config, tx), donate_argnums=0)
-  eval_step = jax.jit(make_eval_step(model))
-  writer = MetricWriter(workdir)
+  train_step = jit_train_step(model, config, tx, state_sh, batch_sh)
+  eval_step = jit_eval_step(model, state_sh.model_variables(), batch_sh)
+  writer = MetricWriter(workdir, active=primary)
   base_rng = jax.random.key(config.seed)
-  start = int(state.step)
+  start = int(sharding.to_host(state.step))
   t0, last_t, last_step = time.time(), time.time(), start
   log(f"train: {config.model.conditioning} ({config.size}), steps {start}->{t.num_steps}, batch {t.batch_size}, "
-      f"{len(splits['train'])} train frames, workdir {workdir}")
+      f"{len(splits['train'])} train frames, workdir {workdir}, mesh {dict(mesh.shape)} "
+      f"({jax.process_count()} process{'es' if jax.process_count() > 1 else ''}, {config.sharding.param_rules} params)")
 
   def validate_and_save(step: int):
     nonlocal best_dist
-    pred = predict(eval_step, state.model_variables(), splits["val"], t.eval_batch_size)
+    pred = predict(eval_step, state.model_variables(), splits["val"], t.eval_batch_size, mesh=mesh)
     val = distance_metrics(pred)
     is_best = val["mean_dist_cm"] < best_dist
     best_dist = min(best_dist, val["mean_dist_cm"])
@@ -450,9 +530,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   # 4. Loop.
   try:
     for step in range(start, t.num_steps):
-      batch = to_device(next(train_it))
+      batch = sharding.shard_batch(host_inputs(next(train_it)), batch_sh, t.batch_size)
       state, metrics = train_step(state, batch, jax.random.fold_in(base_rng, step))
-      metrics = jax.device_get(metrics)
+      metrics = sharding.to_host(metrics)
       if not metrics["finite"]:
         raise FloatingPointError(
             f"step {step}: non-finite loss ({metrics['loss']}) or gradient norm ({metrics['grad_norm']}); "

@@ -503,9 +503,14 @@ class CachedSplit:
   def modalities(self) -> tuple:
     return tuple(self.meta["modalities"])
 
-  def get(self, indices) -> dict:
-    """The batch dict (flexloc_jax.data contract) of frames `indices` (B,), all rows `valid`."""
+  def get(self, indices, keys=None) -> dict:
+    """The batch dict (flexloc_jax.data contract) of frames `indices` (B,), all rows `valid`; only the arrays
+    named in `keys` (plus `valid`) when given."""
     idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+    if keys is not None:
+      unknown = set(keys) - set(self.arrays) - {"valid"}
+      if unknown:
+        raise KeyError(f"{self.cache_dir}: no cached arrays {sorted(unknown)}; have {sorted(self.arrays)}")
     if idx.size and (idx.min() < 0 or idx.max() >= len(self)):
       raise IndexError(f"{self.cache_dir}: frame indices must be in [0, {len(self)}), got {idx.min()}..{idx.max()}")
     # Runs of consecutive indices (an eval pass is one run) are read with one call per array.
@@ -516,6 +521,8 @@ class CachedSplit:
     run_start = run_start.tolist()
     batch = {}
     for name, a in self.arrays.items():
+      if keys is not None and name not in keys:
+        continue
       out = np.empty((idx.size,) + a.shape[1:], a.dtype)  # (B, ...)
       row_bytes = out.nbytes // idx.size if idx.size else 0
       buf = memoryview(out.reshape(-1).view(np.uint8))
@@ -581,18 +588,31 @@ class BatchIterator:
   shuffle=False: one pass in frame order, then StopIteration.
   drop_remainder=False pads the final short batch to `batch_size` by repeating its last frame with
   `valid` False on the padding rows, so every batch has the same shapes.
+
+  Multi-process data parallelism: `batch_size` is the global batch; with `shard_count` > 1 each batch holds
+  only rows [shard_index * b, (shard_index + 1) * b) of the global batch, b = batch_size / shard_count (the
+  rows this process's devices hold, flexloc_jax.sharding.process_shard), so only those frames are read. The
+  global order, the padding and get_state/set_state do not depend on the shard: the processes of one job
+  stay in step, and a run may resume with another process count.
+  `keys`: read only these arrays of the split (default all).
   """
 
   def __init__(self, split: CachedSplit, batch_size: int, *, shuffle: bool = True, seed: int = 0,
-               drop_remainder: bool = True):
+               drop_remainder: bool = True, shard_index: int = 0, shard_count: int = 1, keys=None):
     self.split = split
     self.batch_size = int(batch_size)
     self.shuffle = bool(shuffle)
     self.seed = int(seed)
     self.drop_remainder = bool(drop_remainder)
+    self.shard_index, self.shard_count = int(shard_index), int(shard_count)
+    self.keys = None if keys is None else tuple(keys)
     n = len(split)
     if self.batch_size < 1:
       raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+    if self.shard_count < 1 or not 0 <= self.shard_index < self.shard_count:
+      raise ValueError(f"shard_index {shard_index} / shard_count {shard_count}: expected 0 <= index < count")
+    if self.batch_size % self.shard_count:
+      raise ValueError(f"batch_size {self.batch_size} does not divide into {self.shard_count} shards")
     if self.seed < 0:
       raise ValueError(f"seed: expected >= 0, got {seed}")
     if self.drop_remainder and n < self.batch_size:
@@ -629,11 +649,17 @@ class BatchIterator:
     order = self._epoch_order()
     idx = order[self._position:min(self._position + self.batch_size, self._limit)]
     self._position += idx.shape[0]
-    pad = self.batch_size - idx.shape[0]
-    if pad == 0:
-      return self.split.get(idx)
-    batch = self.split.get(np.concatenate([idx, np.full(pad, idx[-1])]))  # (B, ...) edge-padded
-    batch["valid"][idx.shape[0]:] = False
+    served = idx.shape[0]
+    pad = self.batch_size - served
+    if pad:
+      idx = np.concatenate([idx, np.full(pad, idx[-1])])  # (B,) edge-padded
+    rows = self.batch_size // self.shard_count
+    lo = self.shard_index * rows
+    if self.shard_count > 1:
+      idx = idx[lo:lo + rows]                              # (B / shard_count,) this shard's rows
+    batch = self.split.get(idx) if self.keys is None else self.split.get(idx, keys=self.keys)
+    if pad:
+      batch["valid"][max(0, served - lo):] = False
     return batch
 
   def get_state(self) -> dict:
