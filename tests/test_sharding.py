@@ -229,7 +229,7 @@ def worker_train_then_dump(root, workdir, num_steps, rules, out_path):
   val = train.open_splits(cfg, root, ("val",))["val"]
   pred = train.predict(eval_step, variables, val, cfg.train.eval_batch_size, mesh=mesh)
   np.savez(out_path, step=step, devices=jax.device_count(), results_steps=results["steps"],
-           kernel_spec=str(kernel.sharding.spec), kernel_shards=len({s.index for s in kernel.addressable_shards}),
+           kernel_spec=str(kernel.sharding.spec), kernel_shards=len({str(s.index) for s in kernel.addressable_shards}),
            mean=pred["mean"], cov=pred["cov"], frame=pred["frame"],
            **{f"params/{k}": v for k, v in _flat(sharding.to_host(variables["params"])).items()})
 
@@ -433,10 +433,12 @@ def test_checkpoint_train_on_4_evaluate_on_1_resume_on_2(tiny_root, tmp_path):
   z = np.load(four)
   assert int(z["devices"]) == 4 and int(z["step"]) == 4
   assert str(z["kernel_spec"]) == str(jax.sharding.PartitionSpec(None, "data")) and int(z["kernel_shards"]) == 4
-  # Evaluate on 1 device (this process): the model alone, from the default eval_shape template.
+  # Evaluate on 1 device (this process): the model alone.
   cfg = _config(tiny_root, "fsdp", num_steps=4, eval_every=2, log_every=2)
   model = models.build_model(cfg)
-  template = jax.eval_shape(lambda: models.init_variables(model, jax.random.key(0), cfg))
+  # Shapes only, no sharding (what bin/evaluate passes): the restore lands on this process's device.
+  template = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                          models.init_variables(model, jax.random.key(0), cfg))
   variables, meta, step = checkpointing.restore_model(workdir, template, which="latest")
   assert step == 4 and meta["config"]["sharding"]["param_rules"] == "fsdp"
   four_params = _unflat_npz(z, "params")
