@@ -681,22 +681,33 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   return doc
 
 
-def final_test(model, config, workdir: str, split, template_variables) -> dict:
+def final_test(model, config, workdir: str, split, template_variables, *, eval_step=None, mesh=None) -> dict:
   """bin/train's final stage: the best (else latest) checkpoint on the test split -> results.json entries.
 
   Keys `best_step`, `test` (mean_dist_cm, median_dist_cm, median_mse, frames) and `test_per_view` (mean
   error per view, cm) of the per-frame estimate; for late fusion also `test_kalman` and
   `test_kalman_per_view`, the baseline's Kalman-filtered number. Empty when there is no checkpoint.
+  `template_variables` fixes the structure and the shardings to restore into. With the trainer's
+  `eval_step` and `mesh` the per-frame predictions are computed over the mesh (train.predict, every process
+  gets them all); late fusion, whose filter needs every observer's Gaussian, runs here on this process's
+  default device from a host copy of the variables.
   """
+  from flexloc_jax import sharding, train
   try:
     variables, meta, step = checkpointing.restore_model(workdir, template_variables)
   except FileNotFoundError:
     return {}
-  run = Run(os.path.abspath(workdir), config, model, variables, int(step), dict(meta or {}))
-  frames, outs = predict(run, split, [("all", np.ones(len(config.data.modalities), bool))],
-                         int(config.train.eval_batch_size))
+  bs = int(config.train.eval_batch_size)
+  if eval_step is not None and config.model.conditioning != "late":
+    pred = train.predict(eval_step, variables, split, bs, mesh=mesh)
+    frames = {k: pred[k] for k in train.META_KEYS}
+    est = {"frame": (pred["mean"].astype(np.float64), pred["cov"].astype(np.float64))}
+  else:
+    run = Run(os.path.abspath(workdir), config, model, sharding.to_host(variables), int(step), dict(meta or {}))
+    frames, outs = predict(run, split, [("all", np.ones(len(config.data.modalities), bool))], bs)
+    est = estimates(run, frames, outs["all"], False, kalman.DEFAULT_STD_ACC_CM_S2)
   results = {"best_step": int(step)}
-  for name, (mean, cov) in estimates(run, frames, outs["all"], False, kalman.DEFAULT_STD_ACC_CM_S2).items():
+  for name, (mean, cov) in est.items():
     dist = np.linalg.norm(mean - frames["target"], axis=-1)
     mse = np.mean((mean - frames["target"]) ** 2, axis=-1)
     key = "test" if name == "frame" else f"test_{name}"

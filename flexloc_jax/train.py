@@ -560,7 +560,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
              "train_step_compilations": int(train_step._cache_size())}
   if ckpts.best_step() is not None or ckpts.latest_step() is not None:
     from flexloc_jax import evaluate  # Same code as bin/evaluate (late fusion adds its Kalman number).
-    results.update(evaluate.final_test(model, config, workdir, splits["test"], state.model_variables()))
+    results.update(evaluate.final_test(model, config, workdir, splits["test"], state.model_variables(),
+                                       eval_step=eval_step, mesh=mesh))
   ckpts.close()
   with open(os.path.join(workdir, "results.json"), "w") as fh:
     json.dump(results, fh, indent=2)
