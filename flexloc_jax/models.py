@@ -216,12 +216,19 @@ def init_variables(model: FlexLoc, rng: jax.Array, config, batch_size: int = 2):
   def init(rng, inputs, pose, mask):
     return model.init({"params": rng, "dropout": rng}, inputs, pose, mask, train=False)
 
+  if isinstance(rng, jax.core.Tracer):  # under jax.eval_shape / jit: trace the init, do not compile it
+    return init(rng, inputs, pose, mask)
   lowered = jax.jit(init).lower(rng, inputs, pose, mask)
   try:
     compiled = lowered.compile(compiler_options=INIT_COMPILER_OPTIONS)
   except Exception:  # a backend that rejects the options: compile normally
     compiled = lowered.compile()
   return compiled(rng, inputs, pose, mask)
+
+
+def abstract_variables(model: FlexLoc, config, batch_size: int = 1):
+  """Shapes and dtypes of {'params', 'batch_stats'} (jax.ShapeDtypeStruct leaves), without compiling."""
+  return jax.eval_shape(lambda rng: init_variables(model, rng, config, batch_size), jax.random.key(0))
 
 
 INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}

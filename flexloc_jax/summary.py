@@ -27,7 +27,7 @@ def forward_flops(config, variables=None) -> float:
   """FLOPs of the eval forward for one sample of all nodes and modalities."""
   model = models.build_model(config)
   if variables is None:
-    variables = jax.eval_shape(lambda: models.init_variables(model, jax.random.key(0), config, 1))
+    variables = models.abstract_variables(model, config)
   inputs, pose, mask = models.dummy_inputs(config, 1)
 
   def forward(v, inputs, pose, mask):
@@ -40,7 +40,7 @@ def summarize(config) -> dict:
   """Parameter counts (total, trainable, conditioning) and MACs/FLOPs per sample for `config`."""
   model = models.build_model(config)
   spec = models.ModelSpec.from_config(config)
-  variables = jax.eval_shape(lambda: models.init_variables(model, jax.random.key(0), config, 1))
+  variables = models.abstract_variables(model, config)
   params = variables["params"]
   trainable = models.frozen_mask(params, spec)
   flops = forward_flops(config, variables)
