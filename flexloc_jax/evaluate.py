@@ -146,13 +146,6 @@ def _check_no_extra_leaves(workdir: str, abstract) -> None:
     return
 
 
-def abstract_variables(model, config):
-  """Shapes and dtypes of the model's {'params', 'batch_stats'}, traced without compiling anything."""
-  inputs, pose, mask = models.dummy_inputs(config, 1)
-  return jax.eval_shape(lambda rng: model.init({"params": rng, "dropout": rng}, inputs, pose, mask, train=False),
-                        jax.random.key(0))
-
-
 def load_run(workdir: str) -> Run:
   """Config, model and restored model variables (best checkpoint, else latest) of one workdir."""
   from flexloc_jax import train
@@ -163,7 +156,7 @@ def load_run(workdir: str) -> Run:
   except ValueError as e:
     raise ValueError(f"{workdir}/config.json: {e}") from None
   model = models.build_model(config)
-  abstract = abstract_variables(model, config)
+  abstract = models.abstract_variables(model, config)
   if not any(os.path.isdir(os.path.join(workdir, d)) and any(s.isdigit() for s in os.listdir(os.path.join(workdir, d)))
              for d in ("best", "checkpoints")):
     raise FileNotFoundError(f"{workdir}: no checkpoint (expected {workdir}/best/<step> or "
