@@ -301,18 +301,22 @@ def _bench_worker(conditioning: str, size: str, batch_size: int, steps: int) -> 
   state, metrics = step(state, batch, jax.random.fold_in(base, 0))
   jax.block_until_ready(metrics)
   compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
+  times = []
   for i in range(steps):
+    t0 = time.perf_counter()
     state, metrics = step(state, batch, jax.random.fold_in(base, i + 1))
-  jax.block_until_ready((state, metrics))
-  step_s = (time.perf_counter() - t0) / steps
-  return {"devices": jax.device_count(), "batch_size": batch_size, "step_s": step_s,
-          "samples_per_s": batch_size / step_s, "first_step_s": compile_s}
+    jax.block_until_ready((state, metrics))
+    times.append(time.perf_counter() - t0)
+  # The median step: robust to other jobs on a shared machine.
+  step_s = float(np.median(times))
+  return {"devices": jax.device_count(), "batch_size": batch_size, "median_step_s": step_s,
+          "min_step_s": float(np.min(times)), "samples_per_s": batch_size / step_s, "first_step_s": compile_s}
 
 
 def scaling_benchmark(device_counts: Sequence[int] = (1, 4), *, conditioning: str = "condconv", size: str = "tiny",
-                      batch_size: int = 16, steps: int = 10, timeout_s: float = 600) -> dict:
-  """Samples/s of the sharded train step on 1..4 fake CPU devices at one global batch; one child per count.
+                      batch_size: int = 16, steps: int = 30, timeout_s: float = 900) -> dict:
+  """Samples/s (median step) of the sharded train step on 1..4 fake CPU devices at one global batch; one
+  child process per device count.
 
   The fake devices (`--xla_force_host_platform_device_count`) share this machine's cores, so the work per step
   is the same at every count and the ideal is no change: `efficiency` = samples/s on the most devices /
