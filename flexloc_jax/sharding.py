@@ -84,12 +84,25 @@ def initialize_distributed(coordinator_address: Optional[str] = None, num_proces
     if not 0 <= pid < count:
       raise ValueError(f"--process_id: expected 0..{count - 1}, got {pid}")
     jax.distributed.initialize(address, count, pid)
+    _first_collective()
     return True
   slurm_tasks = int(env.get("SLURM_STEP_NUM_TASKS", env.get("SLURM_NTASKS", "1")) or 1)
   if ("SLURM_PROCID" in env and slurm_tasks > 1) or int(env.get("OMPI_COMM_WORLD_SIZE", "1") or 1) > 1:
     jax.distributed.initialize()  # Cluster auto-detection (SLURM, Open MPI).
+    _first_collective()
     return True
   return False
+
+
+def _first_collective() -> None:
+  """One all-device collective while the processes are still in step (they just joined).
+
+  On CPU the gloo context of a device set is set up at its first collective, and that set-up waits only 30 s
+  for the other processes (measured, jax 0.10: "Gloo context initialization failed: DEADLINE_EXCEEDED"); a
+  process still compiling the train step, or building the data cache, can lag longer. Once the context
+  exists, later collectives wait for a lagging process (tested with a 45 s lag).
+  """
+  barrier("flexloc: all processes joined")
 
 
 def is_primary() -> bool:

@@ -422,8 +422,11 @@ def test_bin_train_two_processes(tiny_root, tmp_path):
   assert res["two"]["data"] == res["one"]["data"] and res["two"]["step"] == 4
   r = compare_training(res["two"], res["one"])
   assert r["loss_rel"] < 1e-4 and r["param_abs"] < 1e-5 and r["mu_abs_over_top"] < 1e-6, r
+  # Written by process 0 only (the other processes' copies would interleave into one corrupt file).
   with open(os.path.join(two, "results.json")) as fh:
-    assert json.load(fh)["steps"] == 4
+    text = fh.read()
+  assert text.count('"workdir"') == 1 and json.loads(text)["steps"] == 4, \
+      f"results.json written by more than one process:\n{text}"
 
 
 def test_checkpoint_train_on_4_evaluate_on_1_resume_on_2(tiny_root, tmp_path):
