@@ -65,7 +65,8 @@ def initialize_distributed(coordinator_address: Optional[str] = None, num_proces
 
   Several processes are recognised from the arguments (bin/train's flags), else the environment variables
   JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, else a SLURM step or an Open MPI job of more
-  than one task (then jax detects address, count and id itself). Call it before any other jax call.
+  than one task (then jax detects address, count and id itself; under SLURM it also gives each task the one
+  GPU numbered SLURM_LOCALID unless JAX_LOCAL_DEVICE_IDS is set). Call it before any other jax call.
   """
   env = os.environ
   address = coordinator_address or env.get("JAX_COORDINATOR_ADDRESS") or None
