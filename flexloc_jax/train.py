@@ -563,6 +563,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     results.update(evaluate.final_test(model, config, workdir, splits["test"], state.model_variables(),
                                        eval_step=eval_step, mesh=mesh))
   ckpts.close()
-  with open(os.path.join(workdir, "results.json"), "w") as fh:
-    json.dump(results, fh, indent=2)
+  if sharding.is_primary():  # one writer: several processes writing at once interleave into corrupt JSON
+    tmp = os.path.join(workdir, f".results.json.tmp-{os.getpid()}")
+    with open(tmp, "w") as fh:
+      json.dump(results, fh, indent=2)
+    os.replace(tmp, os.path.join(workdir, "results.json"))
   return results
