@@ -26,7 +26,6 @@ Shape letters: B samples, N nodes, M modalities, K = N * M observers.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Sequence
 
@@ -35,7 +34,6 @@ import jax
 import jax.numpy as jnp
 
 from flexloc_jax import models
-from flexloc_jax.nn.backbones import AudioEncoder, RadarViT, ResNet18
 from flexloc_jax.nn.heads import Adapter
 from flexloc_jax.nn.layers import Linear, gelu
 
@@ -80,13 +78,7 @@ class LateFusion(nn.Module):
   mean_scale_cm: Sequence[float] = (400.0, 150.0, 400.0)
 
   def _backbone(self, modality: str):
-    s = self.spec  # The same modules and names as models.FlexLoc._backbone.
-    if modality in models.IMAGE_MODALITIES:
-      return ResNet18(s.resnet_width, name=f"{modality}_backbone")
-    if modality == "radar":
-      return RadarViT(dataclasses.replace(s.vit, pos_len=65), s.radar_patch, name="radar_backbone")
-    return AudioEncoder(dataclasses.replace(s.vit, pos_len=s.audio_pos_len), s.audio_window, s.audio_hop,
-                        name="audio_backbone")
+    return models.make_backbone(self.spec, modality)  # the same modules and names as the early model
 
   @nn.compact
   def __call__(self, inputs, pose7, modality_mask, *, train: bool = False):

@@ -105,18 +105,23 @@ def prepare_input(modality: str, x: jax.Array) -> jax.Array:
   return x.astype(jnp.float32)
 
 
+def make_backbone(spec: ModelSpec, modality: str) -> nn.Module:
+  """The backbone of `modality`, named `<modality>_backbone`. Call it inside a compact method; every model
+  (early fusion, late fusion) builds its backbones here, so pretrained and ImageNet weights share one layout."""
+  if modality in IMAGE_MODALITIES:
+    return ResNet18(spec.resnet_width, name=f"{modality}_backbone")
+  if modality == "radar":
+    return RadarViT(dataclasses.replace(spec.vit, pos_len=65), spec.radar_patch, name="radar_backbone")
+  return AudioEncoder(dataclasses.replace(spec.vit, pos_len=spec.audio_pos_len), spec.audio_window,
+                      spec.audio_hop, name="audio_backbone")
+
+
 class FlexLoc(nn.Module):
   """Early fusion of all (modality, node) inputs with optional pose conditioning (see module docstring)."""
   spec: ModelSpec
 
   def _backbone(self, modality: str):
-    s = self.spec
-    if modality in IMAGE_MODALITIES:
-      return ResNet18(s.resnet_width, name=f"{modality}_backbone")
-    if modality == "radar":
-      return RadarViT(dataclasses.replace(s.vit, pos_len=65), s.radar_patch, name="radar_backbone")
-    return AudioEncoder(dataclasses.replace(s.vit, pos_len=s.audio_pos_len), s.audio_window, s.audio_hop,
-                        name="audio_backbone")
+    return make_backbone(self.spec, modality)
 
   @nn.compact
   def __call__(self, inputs, pose7, modality_mask, *, train: bool = False):
