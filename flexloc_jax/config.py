@@ -48,6 +48,12 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   d.audio_len = 1056                 # Samples per 66 ms frame at 16 kHz (shorter chunks right-padded).
   d.radar_mean = 4353.0              # Radar scaling: (x - mean) / std, GDTM's own loader constants.
   d.radar_std = 705.0
+  # Training on part of the train split (the paper's motivation study: one view). Validation and test
+  # splits are unaffected; the backbone pretraining stage sees only the trained frames.
+  d.train_views = ()                 # Train views trained on: () all; else indices within the train split
+                                     # or view names, e.g. (0,) or ("train00",).
+  d.train_fraction = 1.0             # Per trained view, the first fraction of its frames (time order) trained
+                                     # on; the rest is held out: bin/evaluate --split=heldout evaluates it.
 
   # ---------------------------------------------------------------- model
   m = c.model = ml_collections.ConfigDict()

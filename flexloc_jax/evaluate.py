@@ -47,6 +47,8 @@ from flexloc_jax import checkpointing, kalman, models
 from flexloc_jax import config as config_lib
 
 SPLITS = ("train", "val", "test")
+# Also evaluable: "heldout", the train-split frames a run held out (config.data.train_views / train_fraction).
+EVAL_SPLITS = SPLITS + ("heldout",)
 COVERAGE_P = (math.erf(1 / math.sqrt(2)), math.erf(2 / math.sqrt(2)))    # 0.682689, 0.954500
 COVERAGE_CHI2 = tuple(-2.0 * math.log(1.0 - p) for p in COVERAGE_P)       # chi^2_2 quantiles 2.2957, 6.1801
 COVERAGE_DEFINITION = (
@@ -536,9 +538,16 @@ def _markdown(doc: dict) -> str:
 def open_eval_split(config, split: str, data_root: Optional[str] = None):
   """The cached split `split` of the run's dataset (never simulated here)."""
   from flexloc_jax.data import pipeline
-  if split not in SPLITS:
-    raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(SPLITS)}")
+  if split not in EVAL_SPLITS:
+    raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(EVAL_SPLITS)}")
   root = os.path.abspath(data_root or config.data.root)
+  if split == "heldout":  # The frames of the trained views after config.data.train_fraction (never trained on).
+    from flexloc_jax import train
+    full = open_eval_split(config, "train", data_root)
+    rows = train.train_view_frames(config, full)[1]
+    if not len(rows):
+      raise ValueError("--split=heldout: the run holds out no frames (config.data.train_fraction is 1)")
+    return train.SubsetSplit(full, rows)
   split_dir = os.path.join(root, split)
   if not os.path.isdir(split_dir):
     raise FileNotFoundError(f"{split_dir}: split directory missing (data root from "
@@ -553,8 +562,8 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   """Evaluates the workdirs (seeds of one variant) on `split`; writes the outputs; returns report.json's dict."""
   if not workdirs:
     raise ValueError("--workdir: give at least one workdir")
-  if split not in SPLITS:
-    raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(SPLITS)}")
+  if split not in EVAL_SPLITS:
+    raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(EVAL_SPLITS)}")
   # 1. Runs.
   runs = [load_run(w) for w in workdirs]
   check_same_variant(runs)
