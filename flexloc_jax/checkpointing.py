@@ -9,8 +9,16 @@ Items are separate, so evaluation restores the model alone, never the optimizer:
   data   JSON: the training iterator's position (flexloc_jax.data.pipeline.BatchIterator.get_state)
   meta   JSON: step, config (as a dict), validation metrics
 
-Orbax writes each checkpoint into a temporary directory and renames it when complete, so a checkpoint
-that was being written when the process died is never listed as the latest or the best.
+Integrity (a process killed at any moment, a disk that flips bytes or loses a file):
+  - orbax writes each checkpoint into `<step>.orbax-checkpoint-tmp-*` and renames it when complete;
+  - after the write, process 0 adds `<step>/MANIFEST.json`: size and sha256 of every file of the step, written
+    atomically last. A step without a manifest is incomplete and never counts as the latest or the best;
+  - opening a workdir for training (`Checkpoints`) removes leftover temporary directories and moves
+    manifest-less steps to `<workdir>/quarantine/`; restoring verifies the manifest first, and a step that
+    fails (missing file, wrong size, flipped bytes) is moved to `quarantine/` with a message naming the file,
+    and the previous intact step is restored instead (also said on stderr). Nothing is deleted that might
+    hold work: quarantined steps stay on disk.
+  `restore_model` (evaluation) verifies the same way but never moves anything.
 
 Devices: arrays are saved as global arrays, whatever mesh or process count holds them (with several
 processes every process calls `save`, orbax writes each shard once and the JSON items from process 0), and
@@ -20,7 +28,14 @@ onto this process's first device. So a run trained on 4 devices can be evaluated
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import re
+import shutil
+import signal
+import sys
+import time
 from typing import Any, Optional
 
 import jax
@@ -28,6 +43,116 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 ITEMS = ("model", "opt", "data", "meta")
+MANIFEST = "MANIFEST.json"
+QUARANTINE = "quarantine"
+_STEP_RE = re.compile(r"^\d+$")
+_TMP_RE = re.compile(r"^\d+\.orbax-checkpoint-tmp")
+
+
+class CheckpointError(ValueError):
+  """A checkpoint that cannot be used (corrupt, incomplete, or not matching the config); one line."""
+
+
+def _say(msg: str) -> None:
+  """A line on stderr from process 0 (what happened to a checkpoint)."""
+  if jax.process_index() == 0:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _sha256(path: str) -> str:
+  with open(path, "rb") as fh:
+    return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def _step_files(step_dir: str) -> list:
+  """Relative paths of every regular file under `step_dir` except the manifest, sorted."""
+  out = []
+  for dirpath, _, names in os.walk(step_dir):
+    for name in names:
+      rel = os.path.relpath(os.path.join(dirpath, name), step_dir)
+      if rel != MANIFEST:
+        out.append(rel)
+  return sorted(out)
+
+
+def write_manifest(step_dir: str) -> None:
+  """Writes `<step_dir>/MANIFEST.json` (size + sha256 of every file) atomically: temp file, fsync, rename."""
+  files = {rel: {"size": os.path.getsize(os.path.join(step_dir, rel)), "sha256": _sha256(os.path.join(step_dir, rel))}
+           for rel in _step_files(step_dir)}
+  tmp = os.path.join(step_dir, f".{MANIFEST}.tmp-{os.getpid()}")
+  with open(tmp, "w") as fh:
+    json.dump({"files": files}, fh, indent=1)
+    fh.flush()
+    os.fsync(fh.fileno())
+  os.replace(tmp, os.path.join(step_dir, MANIFEST))
+  _fsync_dir(step_dir)
+
+
+def _fsync_dir(path: str) -> None:
+  try:
+    fd = os.open(path, os.O_RDONLY)
+  except OSError:
+    return
+  try:
+    os.fsync(fd)
+  except OSError:
+    pass
+  finally:
+    os.close(fd)
+
+
+def has_manifest(step_dir: str) -> bool:
+  return os.path.isfile(os.path.join(step_dir, MANIFEST))
+
+
+def verify(step_dir: str) -> Optional[str]:
+  """None when every file of the manifest is present with its size and sha256, else the first problem."""
+  path = os.path.join(step_dir, MANIFEST)
+  try:
+    with open(path) as fh:
+      files = json.load(fh)["files"]
+    items = sorted(files.items())
+  except FileNotFoundError:
+    return f"no {MANIFEST} (the process died while writing this checkpoint)"
+  except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+    return f"unreadable {MANIFEST} ({type(e).__name__}: {e})"
+  for rel, want in items:
+    full = os.path.join(step_dir, rel)
+    try:
+      size = os.path.getsize(full)
+    except OSError:
+      return f"missing file {rel}"
+    if size != want.get("size"):
+      return f"file {rel} has {size} bytes, expected {want.get('size')} (truncated or replaced)"
+    if _sha256(full) != want.get("sha256"):
+      return f"file {rel} does not match its sha256 (corrupt bytes)"
+  return None
+
+
+def _steps_on_disk(directory: str) -> list:
+  """Step numbers of the step directories in `directory` (complete or not), newest first."""
+  try:
+    names = os.listdir(directory)
+  except FileNotFoundError:
+    return []
+  return sorted((int(n) for n in names if _STEP_RE.match(n) and os.path.isdir(os.path.join(directory, n))),
+                reverse=True)
+
+
+def intact_steps(directory: str) -> list:
+  """Steps of `directory` that have a manifest (complete writes), newest first; not hashed here."""
+  return [s for s in _steps_on_disk(directory) if has_manifest(os.path.join(directory, str(s)))]
+
+
+def quarantine(workdir: str, directory: str, step: int, why: str) -> str:
+  """Moves `<directory>/<step>` to `<workdir>/quarantine/<kind>-<step>-<why>-<time>`; returns the new path."""
+  dest_root = os.path.join(workdir, QUARANTINE)
+  os.makedirs(dest_root, exist_ok=True)
+  kind = os.path.basename(os.path.normpath(directory))
+  dest = os.path.join(dest_root, f"{kind}-{step}-{why}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
+  os.rename(os.path.join(directory, str(step)), dest)
+  _fsync_dir(directory)
+  return dest
 
 
 def restore_targets(tree: Any) -> Any:
@@ -49,52 +174,161 @@ def _manager(directory: str, keep: int, create: bool = True) -> ocp.CheckpointMa
 
 
 class Checkpoints:
-  """The latest-k and best-1 checkpoint managers of one workdir."""
+  """The latest-k and best-1 checkpoint managers of one workdir (the trainer's view: it repairs the workdir).
 
-  def __init__(self, workdir: str, keep: int = 2):
+  Opening removes partial writes and quarantines incomplete steps (module docstring). `fault_kill_step`
+  (test hook, train.fault_kill_in_save_step) SIGKILLs this process while the checkpoint of that step is being
+  written: `fault_kill_phase` 'write' while orbax's files are in flight, 'manifest' after they are complete
+  but before the manifest.
+  """
+
+  def __init__(self, workdir: str, keep: int = 2, *, fault_kill_step: int = -1, fault_kill_phase: str = "write"):
     self.workdir = os.path.abspath(workdir)
-    self.latest = _manager(os.path.join(self.workdir, "checkpoints"), keep)
-    self.best = _manager(os.path.join(self.workdir, "best"), 1)
+    self.fault_kill_step, self.fault_kill_phase = int(fault_kill_step), str(fault_kill_phase)
+    if self.fault_kill_phase not in ("write", "manifest"):
+      raise ValueError(f"fault_kill_phase: expected 'write' or 'manifest', got {fault_kill_phase!r}")
+    self.dirs = {"latest": os.path.join(self.workdir, "checkpoints"), "best": os.path.join(self.workdir, "best")}
+    if jax.process_index() == 0:
+      for directory in self.dirs.values():
+        self._repair(directory)
+    _barrier("checkpoints repaired")
+    self.latest = _manager(self.dirs["latest"], keep)
+    self.best = _manager(self.dirs["best"], 1)
+
+  def _repair(self, directory: str) -> None:
+    """Removes orbax temporary directories and quarantines manifest-less steps (process 0)."""
+    try:
+      names = sorted(os.listdir(directory))
+    except FileNotFoundError:
+      return
+    for name in names:
+      if _TMP_RE.match(name):
+        shutil.rmtree(os.path.join(directory, name), ignore_errors=True)
+        _say(f"checkpoint: removed {directory}/{name}, a partial write of a killed process")
+    for step in _steps_on_disk(directory):
+      if not has_manifest(os.path.join(directory, str(step))):
+        dest = quarantine(self.workdir, directory, step, "incomplete")
+        _say(f"checkpoint: {directory}/{step} has no {MANIFEST} (the process died while writing it); "
+             f"never used, moved to {dest}")
+
+  def _mngr(self, which: str) -> ocp.CheckpointManager:
+    if which not in self.dirs:
+      raise ValueError(f"which: expected 'latest' or 'best', got {which!r}")
+    return self.latest if which == "latest" else self.best
 
   @staticmethod
   def _args(model, opt, data, meta):
     return ocp.args.Composite(model=ocp.args.StandardSave(model), opt=ocp.args.StandardSave(opt),
                               data=ocp.args.JsonSave(data), meta=ocp.args.JsonSave(meta))
 
+  def _save_one(self, which: str, step: int, model, opt, data, meta) -> None:
+    mngr, directory = self._mngr(which), self.dirs[which]
+    # A step of the same number or newer is from a part of the run being replayed after a fallback to an
+    # older checkpoint; set it aside so orbax neither refuses the step nor keeps the stale one as newest.
+    stale = [s for s in _steps_on_disk(directory) if s >= step]
+    if stale and jax.process_index() == 0:
+      for s in stale:
+        dest = quarantine(self.workdir, directory, s, "superseded")
+        _say(f"checkpoint: {directory}/{s} is being rewritten by the resumed run; the old one moved to {dest}")
+    if stale:
+      _barrier(f"superseded {which} {step}")
+      mngr.reload()
+    mngr.save(step, args=self._args(model, opt, data, meta), force=True)
+    if step == self.fault_kill_step and self.fault_kill_phase == "write":
+      os.kill(os.getpid(), signal.SIGKILL)  # Test hook: die with orbax's writes in flight.
+    mngr.wait_until_finished()
+    if step == self.fault_kill_step and self.fault_kill_phase == "manifest":
+      os.kill(os.getpid(), signal.SIGKILL)  # Test hook: die after the files, before the manifest.
+    if jax.process_index() == 0:
+      write_manifest(os.path.join(directory, str(step)))
+    _barrier(f"manifest {which} {step}")
+
   def save(self, step: int, model, opt, data: dict, meta: dict, *, best: bool = False) -> None:
-    """Saves the latest checkpoint at `step` (and the best one when `best`); blocks until written."""
-    self.latest.save(step, args=self._args(model, opt, data, meta), force=True)
+    """Saves the latest checkpoint at `step` (and the best one when `best`); blocks until written and sealed
+    by its manifest."""
+    self._save_one("latest", step, model, opt, data, meta)
     if best:
-      self.best.save(step, args=self._args(model, opt, data, meta), force=True)
-    self.wait()
+      self._save_one("best", step, model, opt, data, meta)
 
   def wait(self) -> None:
     self.latest.wait_until_finished()
     self.best.wait_until_finished()
 
   def latest_step(self) -> Optional[int]:
-    return self.latest.latest_step()
+    """The newest step with a manifest (a complete write), or None."""
+    steps = intact_steps(self.dirs["latest"])
+    return steps[0] if steps else None
 
   def best_step(self) -> Optional[int]:
-    return self.best.latest_step()
+    steps = intact_steps(self.dirs["best"])
+    return steps[0] if steps else None
 
   def restore(self, abstract_model, abstract_opt, *, which: str = "latest", step: Optional[int] = None):
-    """Restores (model, opt, data, meta) of `which` ('latest' or 'best') at `step` (default: newest), the
-    arrays into the shardings of the targets (restore_targets)."""
-    mngr = self.latest if which == "latest" else self.best
-    step = mngr.latest_step() if step is None else step
-    if step is None:
-      raise FileNotFoundError(f"{mngr.directory}: no checkpoint")
-    check_shapes(os.path.join(str(mngr.directory), str(step), "model"), abstract_model)
-    out = mngr.restore(step, args=ocp.args.Composite(
-        model=ocp.args.StandardRestore(restore_targets(abstract_model)),
-        opt=ocp.args.StandardRestore(restore_targets(abstract_opt)),
-        data=ocp.args.JsonRestore(), meta=ocp.args.JsonRestore()))
-    return out["model"], out["opt"], out["data"], out["meta"]
+    """Restores (model, opt, data, meta) of `which` ('latest' or 'best') at `step` (default: the newest
+    intact step), the arrays into the shardings of the targets (restore_targets).
+
+    Each candidate is verified against its manifest first; a corrupt one is quarantined, said on stderr,
+    and the next older intact step is tried. A checkpoint that verifies but does not fit the config raises
+    CheckpointError (no fallback: older steps would not fit either). When the restored latest step was the
+    best (meta 'is_best') but the best copy is missing (killed between the two writes), it is rewritten.
+    """
+    mngr, directory = self._mngr(which), self.dirs[which]
+    candidates = intact_steps(directory) if step is None else [step]
+    if not candidates:
+      raise FileNotFoundError(f"{directory}: no checkpoint")
+    problems = []
+    for s in candidates:
+      step_dir = os.path.join(directory, str(s))
+      problem = verify(step_dir)
+      if problem is not None:
+        problems.append(f"step {s}: {problem}")
+        if jax.process_index() == 0:
+          dest = quarantine(self.workdir, directory, s, "corrupt")
+          older = [c for c in candidates if c < s]
+          _say(f"checkpoint: {step_dir} is corrupt ({problem}); moved to {dest}; "
+               + (f"falling back to step {older[0]}" if older else "no older checkpoint to fall back to"))
+        continue
+      _barrier(f"verified {which} {s}")
+      mngr.reload()
+      model, opt, data, meta = _restore_step(mngr, step_dir, s, abstract_model, abstract_opt)
+      if (which == "latest" and isinstance(meta, dict) and meta.get("is_best")
+          and self.best_step() != s):
+        _say(f"checkpoint: step {s} was the best but its best/ copy was not written (interrupted); writing it")
+        self._save_one("best", s, model, opt, data, meta)
+      return model, opt, data, meta
+    _barrier(f"no intact {which}")
+    mngr.reload()
+    raise CheckpointError(f"{directory}: no intact checkpoint ({'; '.join(problems)}); the corrupt ones are in "
+                          f"{os.path.join(self.workdir, QUARANTINE)}; move the workdir aside to start afresh")
 
   def close(self) -> None:
     self.latest.close()
     self.best.close()
+
+
+def _barrier(name: str) -> None:
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+    multihost_utils.sync_global_devices(name)
+
+
+def _first_line(e: BaseException) -> str:
+  text = str(e).strip().splitlines()
+  return f"{type(e).__name__}: {text[0] if text else ''}"
+
+
+def _restore_step(mngr, step_dir: str, step: int, abstract_model, abstract_opt=None):
+  """(model, opt, data, meta) of one verified step (opt/data None when `abstract_opt` is None)."""
+  check_shapes(os.path.join(step_dir, "model"), abstract_model)
+  items = {"model": ocp.args.StandardRestore(restore_targets(abstract_model)), "meta": ocp.args.JsonRestore()}
+  if abstract_opt is not None:
+    items.update(opt=ocp.args.StandardRestore(restore_targets(abstract_opt)), data=ocp.args.JsonRestore())
+  try:
+    out = mngr.restore(step, args=ocp.args.Composite(**items))
+  except Exception as e:  # Verified bytes that do not restore: the state layout differs from the config's.
+    raise CheckpointError(f"{step_dir}: intact but does not restore into this config's state ({_first_line(e)}); "
+                          "was the config (optimizer, clipping, model) changed since it was written?") from None
+  return out["model"], out.get("opt"), out.get("data"), out["meta"]
 
 
 def check_shapes(item_dir: str, abstract) -> None:
@@ -116,26 +350,34 @@ def check_shapes(item_dir: str, abstract) -> None:
 def restore_model(workdir: str, abstract_model: Any, *, which: str = "best") -> tuple[Any, dict, int]:
   """Restores only the model variables ({'params', 'batch_stats'}) and the metadata of a workdir.
 
-  Never reads the optimizer state. `abstract_model` (e.g. `jax.eval_shape` of the init) fixes the
-  structure (and, where its leaves carry one, the sharding to restore into: restore_targets); a checkpoint
-  that does not match the config raises ValueError naming the leaf. `which='best'`
-  falls back to the latest checkpoint when no best one exists. Returns (variables, meta, step).
+  Never reads the optimizer state and never changes the workdir (a training may still be writing it).
+  `abstract_model` (e.g. `jax.eval_shape` of the init) fixes the structure (and, where its leaves carry one,
+  the sharding to restore into: restore_targets); a checkpoint that does not match the config raises
+  ValueError naming the leaf. `which='best'` falls back to the latest checkpoint when no best one exists.
+  Steps without a manifest are skipped; a step that fails its manifest is skipped with a message on stderr
+  and the next older one is used. Returns (variables, meta, step).
   """
   root = os.path.abspath(workdir)
   kinds = ("best", "latest") if which == "best" else (which,)
+  problems = []
   for kind in kinds:
     directory = os.path.join(root, "checkpoints" if kind == "latest" else "best")
     if not os.path.isdir(directory):
       continue
-    mngr = _manager(directory, 1, create=False)
-    try:
-      step = mngr.latest_step()
-      if step is None:
+    for step in intact_steps(directory):
+      step_dir = os.path.join(directory, str(step))
+      problem = verify(step_dir)
+      if problem is not None:
+        problems.append(f"{step_dir}: {problem}")
+        _say(f"checkpoint: {step_dir} is corrupt ({problem}); skipping it, trying the next older checkpoint")
         continue
-      check_shapes(os.path.join(directory, str(step), "model"), abstract_model)
-      out = mngr.restore(step, args=ocp.args.Composite(model=ocp.args.StandardRestore(restore_targets(abstract_model)),
-                                                       meta=ocp.args.JsonRestore()))
-      return out["model"], out["meta"], step
-    finally:
-      mngr.close()
-  raise FileNotFoundError(f"{root}: no checkpoint (expected {root}/best/<step> or {root}/checkpoints/<step>)")
+      mngr = _manager(directory, 1, create=False)
+      try:
+        model, _, _, meta = _restore_step(mngr, step_dir, step, abstract_model)
+        return model, meta, step
+      finally:
+        mngr.close()
+  if problems:
+    raise CheckpointError(f"{root}: no intact checkpoint ({'; '.join(problems)})")
+  raise FileNotFoundError(f"{root}: no checkpoint (expected {root}/best/<step> or {root}/checkpoints/<step> "
+                          f"with a {MANIFEST})")

@@ -2,7 +2,8 @@
 
 A user's mistake (bad config value, missing or corrupt file, bad shape) raises ValueError / OSError
 somewhere below; the binaries print `error: <message>` on one line and exit 1 instead of a traceback.
-Set FLEXLOC_DEBUG=1 to see the traceback.
+Set FLEXLOC_DEBUG=1 to see the traceback. A requested stop (SIGTERM/SIGINT, flexloc_jax.interrupt) prints
+`interrupted: <what was saved>` and exits 0.
 """
 from __future__ import annotations
 
@@ -21,8 +22,12 @@ def _guard(main):
     from absl import logging as absl_logging
     if not os.environ.get("FLEXLOC_DEBUG"):
       absl_logging.set_verbosity(absl_logging.ERROR)
+    from flexloc_jax import interrupt
     try:
       return main(argv)
+    except interrupt.Interrupted as e:  # SIGTERM/SIGINT: a clean, requested stop (what was saved is said).
+      print(f"interrupted: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
+      sys.exit(0)
     except USER_ERRORS as e:
       if os.environ.get("FLEXLOC_DEBUG"):
         raise

@@ -108,6 +108,13 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   t.keep_checkpoints = 2             # Latest checkpoints kept (the best is kept in addition).
   t.eval_batch_size = {"tiny": 8, "cpu": 64, "paper": 64}[size]  # Validation / test batch size.
   t.fault_nan_step = -1              # Test hook: make the loss NaN at this step (-1: never).
+  t.max_grad_norm = 1e9              # Stop when the global gradient norm (before clipping) exceeds this:
+                                     # exploding gradients (tiny/cpu runs see ~1e4-1e5); 0 disables.
+  t.fault_grad_scale_step = -1       # Test hook: multiply every gradient by fault_grad_scale at this step (-1: never).
+  t.fault_grad_scale = 1e12          # Test hook: the factor (1e12 turns a normal gradient into an explosion).
+  t.fault_kill_in_save_step = -1     # Test hook: SIGKILL the process while writing this step's checkpoint (-1: never).
+  t.fault_kill_in_save_phase = "write"  # Test hook: when: 'write' (orbax files in flight) or 'manifest'
+                                     # (files written, manifest not yet).
 
   # ---------------------------------------------------------------- pretrain
   # The paper pretrains the mmWave and audio transformer backbones per modality on 5 minutes of one

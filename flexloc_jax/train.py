@@ -99,8 +99,9 @@ def make_train_step(model: models.FlexLoc, config, tx: optax.GradientTransformat
   """The pure step `train_step(state, batch, rng) -> (state, metrics)`; jit it once.
 
   Modality dropout is drawn from `rng` (per batch, or per sample with `train.per_sample_dropout`) and
-  AND-ed into the availability mask. A non-finite loss leaves the state unchanged and reports
-  `finite = False`, so the caller can stop with the last good state intact.
+  AND-ed into the availability mask. A non-finite loss or gradient leaves the state unchanged and reports
+  `finite = False`, a gradient norm above `train.max_grad_norm` likewise with `exploded = True`, so the
+  caller can stop with the last good state intact.
   """
   t = config.train
   num_modalities = len(model.spec.modalities)
@@ -123,17 +124,23 @@ def make_train_step(model: models.FlexLoc, config, tx: optax.GradientTransformat
       return loss, (terms, updates.get("batch_stats", state.batch_stats))
 
     (loss, (terms, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    # Test hook for the exploding-gradient guard: scale every gradient at step train.fault_grad_scale_step.
+    grad_scale = jnp.where(state.step == t.fault_grad_scale_step, t.fault_grad_scale, 1.0)
+    grads = jax.tree.map(lambda g: g * grad_scale.astype(g.dtype), grads)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    grad_norm = optax.global_norm(grads)
+    grad_norm = optax.global_norm(grads)  # Before clipping: what the explosion guard looks at.
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-    keep_old = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+    exploded = (t.max_grad_norm > 0) & (grad_norm > t.max_grad_norm)
+    ok = finite & ~exploded  # A bad step leaves the state unchanged; the loop then stops.
+    keep_old = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
     new_state = TrainState(step=state.step + 1,
                            params=keep_old(params, state.params),
                            batch_stats=keep_old(batch_stats, state.batch_stats),
                            opt_state=keep_old(opt_state, state.opt_state))
     metrics = {"loss": loss, **terms, "grad_norm": grad_norm, "param_norm": optax.global_norm(params),
-               "modalities_kept": jnp.mean(jnp.sum(keep, -1).astype(jnp.float32)), "finite": finite}
+               "modalities_kept": jnp.mean(jnp.sum(keep, -1).astype(jnp.float32)), "finite": finite,
+               "exploded": exploded}
     return new_state, metrics
 
   return train_step
@@ -479,7 +486,12 @@ def _fit(cfg, split, steps: int, *, select=lambda b: b, seed: int, label: str, m
 
 def _check_workdir(workdir: str) -> None:
   """Fails before any compute when the workdir cannot be written (read-only, full disk)."""
-  os.makedirs(workdir, exist_ok=True)
+  if os.path.exists(workdir) and not os.path.isdir(workdir):
+    raise NotADirectoryError(f"workdir {workdir}: exists and is not a directory")
+  try:
+    os.makedirs(workdir, exist_ok=True)
+  except OSError as e:
+    raise OSError(f"workdir {workdir}: cannot be created ({e.strerror or e})") from None
   probe = os.path.join(workdir, f".write-probe-{jax.process_index()}-{os.getpid()}")
   try:
     with open(probe, "wb") as fh:
@@ -489,40 +501,119 @@ def _check_workdir(workdir: str) -> None:
   except OSError as e:
     raise OSError(f"workdir {workdir}: not writable ({e.strerror or e})") from None
   finally:
-    if os.path.exists(probe):
+    try:
       os.remove(probe)
+    except OSError:
+      pass
+
+
+def checkpoint_bytes(state: TrainState) -> int:
+  """Bytes of one checkpoint's arrays (model variables and optimizer state, uncompressed)."""
+  return int(sum(np.prod(np.shape(x)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(state)))
+
+
+def _check_free_space(workdir: str, state: TrainState, keep: int) -> None:
+  """Fails before training when the workdir's filesystem cannot hold the checkpoints this run will keep:
+  `keep` latest + 1 best + 1 being written, each about `checkpoint_bytes(state)` (a full disk)."""
+  one = checkpoint_bytes(state)
+  need = (keep + 2) * one + (1 << 20)
+  st = os.statvfs(workdir)
+  free = st.f_bavail * st.f_frsize
+  if free < need:
+    mib = lambda n: f"{n / (1 << 20):.1f} MiB"
+    raise OSError(28, f"workdir {workdir}: only {mib(free)} free, but checkpoints need about {mib(need)} "
+                      f"({keep} latest + 1 best + 1 being written, {mib(one)} each); free space or use another "
+                      f"--workdir")
+
+
+def _require(cond: bool, key: str, expected: str, got) -> None:
+  if not cond:
+    raise ValueError(f"config.{key}: expected {expected}, got {got!r}")
+
+
+def _positive_ints(value, n: int) -> bool:
+  try:
+    v = tuple(value)
+  except TypeError:
+    return False
+  return len(v) == n and all(isinstance(x, (int, np.integer)) and not isinstance(x, bool) and x > 0 for x in v)
 
 
 def validate_config(config) -> None:
-  """Config faults that would only show up later: one clear line before any compute."""
-  t = config.train
-  if t.batch_size < 1:
-    raise ValueError(f"config.train.batch_size: expected >= 1, got {t.batch_size}")
-  if t.num_steps < 0:
-    raise ValueError(f"config.train.num_steps: expected >= 0, got {t.num_steps}")
-  if not 0 < t.modality_keep_prob <= 1:
-    raise ValueError(f"config.train.modality_keep_prob: expected in (0, 1], got {t.modality_keep_prob}")
-  r, d = config.data.radar_hw
-  p1, p2 = config.model.radar_patch
-  if r % p1 or d % p2:
-    raise ValueError(f"config.model.radar_patch {tuple(config.model.radar_patch)} does not divide "
-                     f"config.data.radar_hw {tuple(config.data.radar_hw)}")
-  n_win = (config.data.audio_len - config.model.audio_window) // config.model.audio_hop + 1
-  if config.model.audio_window > config.data.audio_len or n_win + 1 > config.model.audio_pos_len:
-    raise ValueError(f"config.model.audio_pos_len {config.model.audio_pos_len} < {n_win + 1} audio tokens "
-                     f"(audio_len {config.data.audio_len}, window {config.model.audio_window}, hop "
-                     f"{config.model.audio_hop})")
+  """Config faults that would only show up later: one clear line before any compute (and before the
+  workdir is created)."""
+  t, d, m, p = config.train, config.data, config.model, config.pretrain
+  _require(t.batch_size >= 1, "train.batch_size", ">= 1", t.batch_size)
+  _require(t.eval_batch_size >= 1, "train.eval_batch_size", ">= 1", t.eval_batch_size)
+  _require(t.num_steps >= 0, "train.num_steps", ">= 0", t.num_steps)
+  _require(0 < t.modality_keep_prob <= 1, "train.modality_keep_prob", "in (0, 1]", t.modality_keep_prob)
+  _require(t.log_every >= 1, "train.log_every", ">= 1", t.log_every)
+  _require(t.eval_every >= 1, "train.eval_every", ">= 1", t.eval_every)
+  _require(t.keep_checkpoints >= 1, "train.keep_checkpoints", ">= 1", t.keep_checkpoints)
+  _require(math.isfinite(t.learning_rate) and t.learning_rate > 0, "train.learning_rate", "a finite value > 0",
+           t.learning_rate)
+  _require(t.grad_clip_norm >= 0, "train.grad_clip_norm", ">= 0 (0 disables)", t.grad_clip_norm)
+  _require(t.max_grad_norm >= 0, "train.max_grad_norm", ">= 0 (0 disables)", t.max_grad_norm)
+  _require(t.fault_kill_in_save_phase in ("write", "manifest"), "train.fault_kill_in_save_phase",
+           "'write' or 'manifest'", t.fault_kill_in_save_phase)
+  _require(d.num_nodes >= 1, "data.num_nodes", ">= 1", d.num_nodes)
+  for key in ("camera_hw", "depth_hw", "radar_hw"):
+    _require(_positive_ints(d[key], 2), f"data.{key}", "two positive integers (H, W)", d[key])
+  _require(_positive_ints(m.radar_patch, 2), "model.radar_patch", "two positive integers", m.radar_patch)
+  for key in ("audio_len", "audio_channels"):
+    _require(d[key] >= 1, f"data.{key}", ">= 1", d[key])
+  for key in ("audio_window", "audio_hop", "audio_pos_len"):
+    _require(m[key] >= 1, f"model.{key}", ">= 1", m[key])
+  _require(d.radar_std > 0, "data.radar_std", "> 0", d.radar_std)
+  r, dop = d.radar_hw
+  p1, p2 = m.radar_patch
+  if r % p1 or dop % p2:
+    raise ValueError(f"config.model.radar_patch {tuple(m.radar_patch)} does not divide "
+                     f"config.data.radar_hw {tuple(d.radar_hw)}")
+  n_win = (d.audio_len - m.audio_window) // m.audio_hop + 1
+  if m.audio_window > d.audio_len or n_win + 1 > m.audio_pos_len:
+    raise ValueError(f"config.model.audio_pos_len {m.audio_pos_len} < {n_win + 1} audio tokens "
+                     f"(audio_len {d.audio_len}, window {m.audio_window}, hop {m.audio_hop})")
   for name in ("camera_hw", "depth_hw"):
-    h, w = getattr(config.data, name)
+    h, w = d[name]
     if h < 8 or w < 8:
       raise ValueError(f"config.data.{name} {(h, w)}: ResNet-18 needs inputs of at least 8x8")
+  bad = [x for x in p.modalities if x not in d.modalities or x not in ("audio", "radar")] if p.enabled else []
+  _require(not bad, "pretrain.modalities", f"transformer modalities among config.data.modalities "
+           f"{tuple(x for x in d.modalities if x in ('audio', 'radar'))}", tuple(p.modalities))
+  _require(p.steps >= 0, "pretrain.steps", ">= 0", p.steps)
   models.ModelSpec.from_config(config)
+
+
+def _check_data_root(config) -> None:
+  """A missing data root with simulation off: said before the workdir is created (resolve_data_root would
+  say the same later)."""
+  d = config.data
+  if not d.simulate_if_missing:
+    root = os.path.abspath(d.root)
+    missing = [s for s in SPLITS if not os.path.isdir(os.path.join(root, s))]
+    if missing:
+      raise FileNotFoundError(f"config.data.root: {root} " + (
+          f"lacks split directories {missing} (expected train/ val/ test/)" if os.path.isdir(root) else
+          "does not exist and data.simulate_if_missing is False"))
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   """Trains `config` in `workdir` (resuming from its newest checkpoint) and evaluates the best checkpoint
-  on the test split. Returns the final summary (also written to `<workdir>/results.json`)."""
+  on the test split. Returns the final summary (also written to `<workdir>/results.json`).
+
+  SIGTERM/SIGINT (flexloc_jax.interrupt): in the training loop the first one saves a checkpoint after the
+  current step and raises `interrupt.Interrupted` (bin/train: exit 0); before the loop it raises at once
+  (nothing new to save); a second signal ends the process at once.
+  """
+  from flexloc_jax import interrupt
+  with interrupt.StopOnSignal() as stop:
+    return _train_and_evaluate(config, workdir, stop)
+
+
+def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stop) -> dict:
   validate_config(config)
+  _check_data_root(config)
   mesh = sharding.make_mesh(config)  # Unknown mesh axis, batch not divisible by the devices: fail here.
   primary = sharding.is_primary()
   workdir = os.path.abspath(workdir)
@@ -550,9 +641,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   model = models.build_model(config)
   variables = models.init_variables(model, jax.random.key(config.seed), config)
   tx = make_optimizer(config, variables["params"], model.spec)
-  ckpts = checkpointing.Checkpoints(workdir, keep=t.keep_checkpoints)
+  ckpts = checkpointing.Checkpoints(workdir, keep=t.keep_checkpoints, fault_kill_step=t.fault_kill_in_save_step,
+                                    fault_kill_phase=t.fault_kill_in_save_phase)
   state = TrainState(jnp.int32(0), variables["params"], variables.get("batch_stats", {}),
                      tx.init(variables["params"]))
+  _check_free_space(workdir, state, t.keep_checkpoints)  # A full disk: before pretraining and training.
   state_sh = sharding.state_shardings(state, mesh, config)
   batch_sh = sharding.batch_sharding(mesh)
   shard = sharding.process_shard(batch_sh, t.batch_size)
@@ -604,37 +697,59 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     is_best = val["mean_dist_cm"] < best_dist
     best_dist = min(best_dist, val["mean_dist_cm"])
     writer.write(step, "val", val)
-    meta = {"step": step, "config": config.to_dict(), "val": val, "best_val_dist_cm": best_dist}
+    meta = {"step": step, "config": config.to_dict(), "val": val, "best_val_dist_cm": best_dist,
+            "is_best": bool(is_best)}
     ckpts.save(step, state.model_variables(), {"step": state.step, "opt_state": state.opt_state},
                train_it.get_state(), json.loads(json.dumps(meta, default=str)), best=is_best)
     log(f"val step {step}: mean {val['mean_dist_cm']:.2f} cm, median MSE {val['median_mse']:.1f}"
         f"{' (best)' if is_best else ''}")
 
-  # 4. Loop.
+  def save_on_signal(step: int):
+    """The checkpoint of a signalled stop: latest only, no validation (that could take minutes)."""
+    if ckpts.latest_step() != step:
+      meta = {"step": step, "config": config.to_dict(), "val": None, "best_val_dist_cm": best_dist,
+              "is_best": False, "interrupted": stop.requested}
+      ckpts.save(step, state.model_variables(), {"step": state.step, "opt_state": state.opt_state},
+                 train_it.get_state(), json.loads(json.dumps(meta, default=str)))
+    raise stop.interrupted(f"checkpoint saved at step {step} in {workdir}; rerun the same command to resume")
+
+  # 4. Loop. A first SIGTERM/SIGINT only sets stop.requested: the step finishes, a checkpoint is saved.
   try:
-    for step in range(start, t.num_steps):
-      batch = sharding.shard_batch(host_inputs(next(train_it)), batch_sh, t.batch_size)
-      state, metrics = train_step(state, batch, jax.random.fold_in(base_rng, step))
-      metrics = sharding.to_host(metrics)
-      if not metrics["finite"]:
-        raise FloatingPointError(
-            f"step {step}: non-finite loss ({metrics['loss']}) or gradient norm ({metrics['grad_norm']}); "
-            f"stopped, the last good checkpoint (step {ckpts.latest_step()}) is kept")
-      done = step + 1
-      if done % t.log_every == 0 or done == t.num_steps:
-        now = time.time()
-        sps = (done - last_step) * t.batch_size / max(now - last_t, 1e-9)
-        eta = (t.num_steps - done) * (now - last_t) / max(done - last_step, 1)
-        log(f"step {done}/{t.num_steps} loss {metrics['loss']:.3f} dist {metrics['dist_cm']:.1f} cm "
-            f"|g| {metrics['grad_norm']:.2f} {sps:.1f} samples/s ETA {_fmt_eta(eta)}")
-        writer.write(done, "train", {k: v for k, v in metrics.items() if k != "finite"} | {"samples_per_s": sps})
-        last_t, last_step = now, done
-      if done % t.eval_every == 0 or done == t.num_steps:
-        validate_and_save(done)
-        last_t = time.time()  # Keep validation and checkpoint time out of the training rate.
+    with stop.deferred():
+      if stop.requested:
+        save_on_signal(start)
+      for step in range(start, t.num_steps):
+        batch = sharding.shard_batch(host_inputs(next(train_it)), batch_sh, t.batch_size)
+        state, metrics = train_step(state, batch, jax.random.fold_in(base_rng, step))
+        metrics = sharding.to_host(metrics)
+        if not metrics["finite"]:
+          raise FloatingPointError(
+              f"step {step}: non-finite loss ({metrics['loss']}) or gradient norm ({metrics['grad_norm']}); "
+              f"stopped, the last good checkpoint (step {ckpts.latest_step()}) is kept")
+        if metrics["exploded"]:
+          raise FloatingPointError(
+              f"step {step}: exploding gradients (global norm {metrics['grad_norm']:.3g} > config.train."
+              f"max_grad_norm {t.max_grad_norm:g}); stopped, the last good checkpoint (step "
+              f"{ckpts.latest_step()}) is kept (lower train.learning_rate or set train.grad_clip_norm)")
+        done = step + 1
+        if done % t.log_every == 0 or done == t.num_steps:
+          now = time.time()
+          sps = (done - last_step) * t.batch_size / max(now - last_t, 1e-9)
+          eta = (t.num_steps - done) * (now - last_t) / max(done - last_step, 1)
+          log(f"step {done}/{t.num_steps} loss {metrics['loss']:.3f} dist {metrics['dist_cm']:.1f} cm "
+              f"|g| {metrics['grad_norm']:.2f} {sps:.1f} samples/s ETA {_fmt_eta(eta)}")
+          writer.write(done, "train", {k: v for k, v in metrics.items() if k not in ("finite", "exploded")}
+                       | {"samples_per_s": sps})
+          last_t, last_step = now, done
+        if done % t.eval_every == 0 or done == t.num_steps:
+          validate_and_save(done)
+          last_t = time.time()  # Keep validation and checkpoint time out of the training rate.
+        if stop.requested:
+          save_on_signal(done)
   finally:
     ckpts.wait()
     writer.close()
+  stop.message = "during the final test; training is complete and checkpointed (rerun to redo the test)"
   train_time = time.time() - t0
 
   # 5. Test: the best checkpoint on the test views.
