@@ -1,0 +1,201 @@
+"""bin/reproduce: the plan, train_views / train_fraction, the report computed from the run outputs, skip and resume."""
+import json
+import os
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from flexloc_jax import config as config_lib
+from flexloc_jax import reproduce, train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# ------------------------------------------------------------------------------------------ units
+
+
+class _FakeSplit:
+  """The parts of a CachedSplit that train_view_frames reads: 3 views, rows interleaved, timestamps shuffled."""
+
+  def __init__(self):
+    view = np.array([0, 1, 0, 2, 0, 1, 0, 0, 1, 0, 2])
+    ts = np.arange(len(view))[::-1] * 66  # Later rows are earlier in time.
+    self.arrays = {"view": view, "timestamp": ts}
+    self.view_names = ["train00", "train01", "train02"]
+    self.cache_dir = "fake"
+
+
+def test_train_view_frames_selects_views_and_holds_out_the_last_frames():
+  cfg = config_lib.get_config("none", "tiny")
+  split = _FakeSplit()
+  trained, held = train.train_view_frames(cfg, split)
+  np.testing.assert_array_equal(trained, np.arange(11))   # Defaults: every row, none held out.
+  assert len(held) == 0
+  assert train.restrict_train_split(cfg, split) is split
+  cfg.data.train_views = ("train00",)
+  cfg.data.train_fraction = 0.5
+  trained, held = train.train_view_frames(cfg, split)
+  # View 0 rows 0 2 4 6 7 9; in time order 9 7 6 4 2 0: the first half (earliest) trained on.
+  np.testing.assert_array_equal(trained, [6, 7, 9])
+  np.testing.assert_array_equal(held, [0, 2, 4])
+  cfg.data.train_views = (2, 1)
+  cfg.pretrain.enabled = False
+  cfg.data.train_fraction = 1.0
+  trained, held = train.train_view_frames(cfg, split)
+  np.testing.assert_array_equal(trained, [1, 3, 5, 8, 10])
+  sub = train.restrict_train_split(cfg, split)
+  assert isinstance(sub, train.SubsetSplit) and len(sub) == 5
+  np.testing.assert_array_equal(sub.arrays["view"], [1, 2, 1, 1, 2])
+  assert sub.view_names == split.view_names
+  cfg.pretrain.enabled = True  # pretrain.view 0 is not trained on
+  with pytest.raises(ValueError, match="pretrain.view 0 is not among"):
+    train.train_view_frames(cfg, split)
+  cfg.data.train_views = ("train09",)
+  with pytest.raises(ValueError, match="'train09' is not a train view"):
+    train.train_view_frames(cfg, split)
+
+
+def test_plan_quick_full_overrides_and_commands(tmp_path):
+  full = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False)
+  names = {r.row.name for r in full}
+  assert {"early", "condconv", "cln", "both", "late", "pose_token", "cross_attention", "condconv-nodropout",
+          "condconv-nopretrain", "cln-nopretrain", "early-1view"} == names
+  assert len(full) == 3 * len(reproduce.PLAN)
+  assert all(r.steps == reproduce.STEPS["cpu"]["full"][0] for r in full)
+  quick = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, steps=7, variants=["early-1view", "condconv-nodropout"])
+  assert [r.name for r in quick] == ["condconv-nodropout-seed0", "early-1view-seed0"]
+  nodrop, one_view = quick
+  assert nodrop.overrides()["train.modality_keep_prob"] == 1.0
+  cmd = one_view.train_command()
+  assert cmd[0] == sys.executable and cmd[1].endswith("bin/train")
+  assert "--config.data.train_views=(0,)" in cmd and "--config.train.num_steps=7" in cmd
+  assert "--config.train.eval_every=7" in cmd  # the one-view model: no model selection on unseen views
+  assert one_view.row.splits == ("test", "heldout")
+  assert one_view.workdir == str(tmp_path / "runs" / "early-1view-seed0")
+  with pytest.raises(ValueError, match="unknown nope"):
+    reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["nope"])
+  env = reproduce.child_env(str(tmp_path), jobs=2)
+  assert env["XLA_FLAGS"].endswith(reproduce.SERIAL_XLA_FLAGS)
+  assert "JAX_COMPILATION_CACHE_DIR" in env  # the test session's cache (conftest), else OUT/.xla-cache
+
+
+def test_compare_and_spread():
+  a = {"average": {"mean": 10.0, "std": 1.0}}
+  b = {"average": {"mean": 20.0, "std": 2.0}}
+  c = reproduce.compare(a, b)
+  assert c["improvement_pct"] == pytest.approx(50.0) and c["beyond_spread"] is True
+  c = reproduce.compare(a, {"average": {"mean": 12.0, "std": 1.5}})
+  assert c["beyond_spread"] is False
+  assert reproduce.compare(a, {"average": {"mean": 12.0, "std": None}})["beyond_spread"] is None
+  assert reproduce._paper_pct("condconv", "early") == pytest.approx(46.84, abs=0.01)
+  assert reproduce._paper_pct("cln", "early") == pytest.approx(17.94, abs=0.01)
+
+
+# ------------------------------------------------------------------------------------------ end to end
+
+
+def _reproduce(out, data, *extra, env=None):
+  cmd = [sys.executable, os.path.join(ROOT, "bin", "reproduce"), "--size=tiny", "--seeds=1", "--steps=2",
+         "--pretrain_steps=1", f"--out={out}", f"--data_root={data}", *extra]
+  return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=900)
+
+
+def _check_report_matches_runs(out, names):
+  """REPORT.md's Table I rows and report.json hold exactly the numbers of each run's eval-test/report.json."""
+  doc = json.load(open(os.path.join(out, "report.json")))
+  text = open(os.path.join(out, "REPORT.md")).read()
+  for name in names:
+    ev = json.load(open(os.path.join(out, "runs", f"{name}-seed0", "eval-test", "report.json")))
+    stats = ev["runs"][0]["estimators"][ev["headline"]]
+    agg = doc["aggregates"][name]
+    assert agg["average"]["mean"] == pytest.approx(stats["view_average_cm"])
+    assert agg["p90"]["mean"] == pytest.approx(stats["overall"]["p90_cm"])
+    for v, s in stats["views"].items():
+      assert agg["views"][v]["mean"] == pytest.approx(s["mean_cm"])
+    row = next(line for line in text.splitlines() if line.startswith(f"| {reproduce.LABELS[name]} | 1 |"))
+    assert f"**{stats['view_average_cm']:.2f}**" in row
+    for s in stats["views"].values():
+      assert f"{s['mean_cm']:.2f}" in row
+    for sub, value in ev["modality_subsets"].items():
+      assert agg["subsets"][sub]["mean"] == pytest.approx(value["estimators"][ev["headline"]]["view_average_cm"]["mean"])
+  for section in ("## Headline", "## Table I analogue", "## CDF of all methods", "## Overhead against early fusion",
+                  "## Modality-dropout ablation", "## Pretraining ablation", "## Motivation study", "## Runs"):
+    assert section in text
+  assert re.search(r"Report written from commit `[0-9a-f]{40}`", text)
+  assert "bin/reproduce --size=tiny --seeds=1" in text and "Wall time of that invocation" in text
+  assert os.path.getsize(os.path.join(out, "cdf.png")) > 1000
+  return doc, text
+
+
+def test_reproduce_end_to_end_skip_and_report_only(tmp_path):
+  out, data = str(tmp_path / "out"), str(tmp_path / "data")
+  first = _reproduce(out, data, "--variants=early,condconv", "--jobs=2")
+  assert first.returncode == 0, first.stderr[-3000:]
+  assert "[2/2 finished]" in first.stderr
+  doc, text = _check_report_matches_runs(out, ["early", "condconv"])
+  assert "CondConv) vs Early fusion (no pose)** on the unseen test views" in text
+  assert "one seed" in text  # one seed: the spread cannot be told
+  overhead = doc["overhead"]["condconv"]
+  summary = json.load(open(os.path.join(out, "runs", "condconv-seed0", "eval-test", "summary.json")))
+  assert overhead["extra_params"] == summary["overhead"]["extra_params"] > 0
+  assert f"{summary['variant']['params']:,}" in text
+  rec = json.load(open(os.path.join(out, "runs", "early-seed0", "reproduce.json")))
+  assert rec["status"] == "done" and rec["train_wall_s"] > 0 and "--config.seed=0" in rec["train_command"]
+
+  # A rerun skips the finished runs: no child process, the logs untouched.
+  log = os.path.join(out, "runs", "early-seed0", "train.log")
+  before = os.path.getmtime(log), os.path.getsize(log)
+  again = _reproduce(out, data, "--variants=early,condconv")
+  assert again.returncode == 0, again.stderr[-3000:]
+  assert again.stderr.count("finished earlier, skipped") == 2 and "to do" not in again.stderr
+  assert (os.path.getmtime(log), os.path.getsize(log)) == before
+
+  # --report-only (hyphen spelling too) regenerates the report from the runs alone.
+  os.remove(os.path.join(out, "REPORT.md"))
+  os.remove(os.path.join(out, "cdf.png"))
+  only = _reproduce(out, data, "--variants=early,condconv", "--report-only")
+  assert only.returncode == 0, only.stderr[-3000:]
+  assert "skipped" not in only.stderr
+  doc2, text2 = _check_report_matches_runs(out, ["early", "condconv"])
+  assert doc2["aggregates"] == doc["aggregates"]
+  # Its command line stays the last training invocation's.
+  invocations = [json.loads(x) for x in open(os.path.join(out, "reproduce-log.jsonl"))]
+  assert len(invocations) == 2 and not any(i["report_only"] for i in invocations)
+
+
+def test_reproduce_reports_a_failing_run_and_goes_on(tmp_path):
+  out, data = str(tmp_path / "out"), str(tmp_path / "data")
+  # A workdir that holds another run: that run fails with a clear line, the report still comes out.
+  os.makedirs(os.path.join(out, "runs", "early-seed0"))
+  with open(os.path.join(out, "runs", "early-seed0", "reproduce.json"), "w") as fh:
+    json.dump({"identity": {"config": "configs/late.py:tiny", "overrides": {}}}, fh)
+  res = _reproduce(out, data, "--variants=early")
+  assert res.returncode == 1
+  assert "early-seed0: FAILED" in res.stderr and "holds a different run" in res.stderr
+  assert res.stderr.strip().splitlines()[-1].startswith("error: 1 run(s) failed: early-seed0")
+  text = open(os.path.join(out, "REPORT.md")).read()
+  assert "Missing or failed runs (1)" in text and "holds a different run" in text
+
+
+@pytest.mark.slow
+def test_reproduce_whole_plan_at_tiny_size_with_resume(tmp_path):
+  out, data = str(tmp_path / "out"), str(tmp_path / "data")
+  res = _reproduce(out, data, "--jobs=2")
+  assert res.returncode == 0, res.stderr[-3000:]
+  names = [r.name for r in reproduce.PLAN if r.study == "main"]
+  doc, text = _check_report_matches_runs(out, names)
+  ev = json.load(open(os.path.join(out, "runs", "early-1view-seed0", "eval-heldout", "report.json")))
+  assert list(ev["availability"]) == ["train00"]  # held-out frames of the trained view only
+  assert doc["motivation"]["same_view"]["mean"] == pytest.approx(ev["runs"][0]["estimators"]["frame"]["view_average_cm"])
+  assert "early fusion, one view" in text and "without modality dropout" in text and "from scratch" in text
+  assert set(doc["pretraining"]) == {"condconv", "cln"}
+  cfg = json.load(open(os.path.join(out, "runs", "condconv-nodropout-seed0", "config.json")))
+  assert cfg["train"]["modality_keep_prob"] == 1.0
+  # More steps: the finished runs resume from their checkpoints instead of starting again.
+  more = _reproduce(out, data, "--variants=early", "--steps=3")
+  assert more.returncode == 0, more.stderr[-3000:]
+  assert "from step 2" in open(os.path.join(out, "runs", "early-seed0", "train.log")).read()
+  assert json.load(open(os.path.join(out, "runs", "early-seed0", "results.json")))["steps"] == 3
