@@ -725,7 +725,7 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
     pretraining[name] = c
     p = PAPER["pretraining"][name]
     add(f"| {LABELS[name]} | {_fmt((aggs.get(name) or {}).get('average'))} | {_fmt((aggs.get(scratch) or {}).get('average'))} | "
-        f"{_pct(c.get('improvement_pct'))} better | {p[0]:.2f} | {p[1]:.2f} |")
+        f"{_pct(c.get('improvement_pct')) + ' better' if c.get('available') else 'n/a'} | {p[0]:.2f} | {p[1]:.2f} |")
   add("")
 
   # Motivation.
