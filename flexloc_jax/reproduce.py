@@ -777,7 +777,7 @@ def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
   new = aggs["early-1view"]
   all_views = aggs.get("early")
   cfg = e["runs"][0]["config"].get("data", {})
-  trained = cfg.get("train_views")
+  trained = ", ".join(same["views"]) + f" (data.train_views={tuple(cfg.get('train_views') or ())})"
   c = compare(same, new)  # "same" better than "new" by c's improvement
   ratio = new["average"]["mean"] / same["average"]["mean"] if same["average"]["mean"] else None
   if c["beyond_spread"] is None:
