@@ -234,14 +234,24 @@ class Checkpoints:
       _barrier(f"superseded {which} {step}")
       mngr.reload()
     mngr.save(step, args=self._args(model, opt, data, meta), force=True)
-    if step == self.fault_kill_step and self.fault_kill_phase == "write":
-      os.kill(os.getpid(), signal.SIGKILL)  # Test hook: die with orbax's writes in flight.
+    self._fault_hook(step, "write")  # orbax's writes are in flight here
     mngr.wait_until_finished()
-    if step == self.fault_kill_step and self.fault_kill_phase == "manifest":
-      os.kill(os.getpid(), signal.SIGKILL)  # Test hook: die after the files, before the manifest.
+    self._fault_hook(step, "manifest")  # files complete, manifest not yet written
     if jax.process_index() == 0:
       write_manifest(os.path.join(directory, str(step)))
     _barrier(f"manifest {which} {step}")
+
+  def _fault_hook(self, step: int, phase: str) -> None:
+    """Test hook: SIGKILL once per workdir (a marker file records it, so rerunning the same command with the
+    hook still set resumes instead of dying again)."""
+    if step != self.fault_kill_step or phase != self.fault_kill_phase or jax.process_index() != 0:
+      return
+    marker = os.path.join(self.workdir, f".fault-kill-in-save-{step}-{phase}")
+    if os.path.exists(marker):
+      return
+    with open(marker, "w") as fh:
+      fh.write("fired\n")
+    os.kill(os.getpid(), signal.SIGKILL)
 
   def save(self, step: int, model, opt, data: dict, meta: dict, *, best: bool = False) -> None:
     """Saves the latest checkpoint at `step` (and the best one when `best`); blocks until written and sealed

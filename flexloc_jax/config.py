@@ -112,7 +112,8 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
                                      # exploding gradients (tiny/cpu runs see ~1e4-1e5); 0 disables.
   t.fault_grad_scale_step = -1       # Test hook: multiply every gradient by fault_grad_scale at this step (-1: never).
   t.fault_grad_scale = 1e12          # Test hook: the factor (1e12 turns a normal gradient into an explosion).
-  t.fault_kill_in_save_step = -1     # Test hook: SIGKILL the process while writing this step's checkpoint (-1: never).
+  t.fault_kill_in_save_step = -1     # Test hook: SIGKILL the process while writing this step's checkpoint, once
+                                     # per workdir (a marker file; rerunning resumes) (-1: never).
   t.fault_kill_in_save_phase = "write"  # Test hook: when: 'write' (orbax files in flight) or 'manifest'
                                      # (files written, manifest not yet).
 

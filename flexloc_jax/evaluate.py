@@ -686,8 +686,9 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
 def final_test(model, config, workdir: str, split, template_variables, *, eval_step=None, mesh=None) -> dict:
   """bin/train's final stage: the best (else latest) checkpoint on the test split -> results.json entries.
 
-  Keys `best_step`, `test` (mean_dist_cm, median_dist_cm, median_mse, frames) and `test_per_view` (mean
-  error per view, cm) of the per-frame estimate; for late fusion also `test_kalman` and
+  Keys `best_step`, `test` (mean_dist_cm, median_dist_cm, median_mse, frames), `test_per_view` (mean
+  error per view, cm) of the per-frame estimate, `test_availability` (per view: frames, and frames with each
+  modality on any node / per node, as bin/evaluate's report); for late fusion also `test_kalman` and
   `test_kalman_per_view`, the baseline's Kalman-filtered number. Empty when there is no checkpoint.
   `template_variables` fixes the structure and the shardings to restore into. With the trainer's
   `eval_step` and `mesh` the per-frame predictions are computed over the mesh (train.predict, every process
@@ -717,6 +718,8 @@ def final_test(model, config, workdir: str, split, template_variables, *, eval_s
                     "median_mse": float(np.sort(mse)[len(mse) // 2]), "frames": int(len(dist))}
     results[f"{key}_per_view"] = {split.view_names[v]: float(dist[frames["view"] == v].mean())
                                   for v in np.unique(frames["view"])}
+  # Missing sensors are masked, not zero-filled data: say how many frames each view had per modality.
+  results["test_availability"] = availability(frames, tuple(config.data.modalities), split.view_names)
   log(f"test (checkpoint step {step}): mean {results['test']['mean_dist_cm']:.2f} cm over "
       f"{results['test']['frames']} frames; per view " +
       ", ".join(f"{k} {v:.1f}" for k, v in results["test_per_view"].items()) +

@@ -507,23 +507,25 @@ def _check_workdir(workdir: str) -> None:
       pass
 
 
-def checkpoint_bytes(state: TrainState) -> int:
-  """Bytes of one checkpoint's arrays (model variables and optimizer state, uncompressed)."""
-  return int(sum(np.prod(np.shape(x)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(state)))
+def checkpoint_bytes(config) -> int:
+  """Bytes of one checkpoint's arrays, uncompressed: model variables plus Adam's two moments of the params
+  (shapes only: jax.eval_shape, no compile, no data)."""
+  nbytes = lambda tree: int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree)))
+  abstract = models.abstract_variables(models.build_model(config), config)
+  return nbytes(abstract) + 2 * nbytes(abstract["params"])
 
 
-def _check_free_space(workdir: str, state: TrainState, keep: int) -> None:
+def _check_free_space(workdir: str, config, keep: int) -> None:
   """Fails before training when the workdir's filesystem cannot hold the checkpoints this run will keep:
-  `keep` latest + 1 best + 1 being written, each about `checkpoint_bytes(state)` (a full disk)."""
-  one = checkpoint_bytes(state)
+  `keep` latest + 1 best + 1 being written, each about `checkpoint_bytes(config)` (a full disk)."""
+  one = checkpoint_bytes(config)
   need = (keep + 2) * one + (1 << 20)
   st = os.statvfs(workdir)
   free = st.f_bavail * st.f_frsize
   if free < need:
     mib = lambda n: f"{n / (1 << 20):.1f} MiB"
-    raise OSError(28, f"workdir {workdir}: only {mib(free)} free, but checkpoints need about {mib(need)} "
-                      f"({keep} latest + 1 best + 1 being written, {mib(one)} each); free space or use another "
-                      f"--workdir")
+    raise OSError(f"workdir {workdir}: only {mib(free)} free, but checkpoints need about {mib(need)} "
+                  f"({keep} latest + 1 best + 1 being written, {mib(one)} each); free space or use another --workdir")
 
 
 def _require(cond: bool, key: str, expected: str, got) -> None:
@@ -618,6 +620,7 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stop) -
   primary = sharding.is_primary()
   workdir = os.path.abspath(workdir)
   _check_workdir(workdir)
+  _check_free_space(workdir, config, config.train.keep_checkpoints)  # A full disk: before data and compute.
   if primary:
     with open(os.path.join(workdir, "config.json"), "w") as fh:
       fh.write(config.to_json(indent=2))
@@ -645,7 +648,6 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stop) -
                                     fault_kill_phase=t.fault_kill_in_save_phase)
   state = TrainState(jnp.int32(0), variables["params"], variables.get("batch_stats", {}),
                      tx.init(variables["params"]))
-  _check_free_space(workdir, state, t.keep_checkpoints)  # A full disk: before pretraining and training.
   state_sh = sharding.state_shardings(state, mesh, config)
   batch_sh = sharding.batch_sharding(mesh)
   shard = sharding.process_shard(batch_sh, t.batch_size)

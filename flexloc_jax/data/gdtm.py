@@ -17,7 +17,9 @@ Writing (the simulator's back end; files stay open, the split appears atomically
     w.write_respeaker(ts, 1, wave_n_by_6); w.write_mmwave(ts, 1, range_doppler)
 
 Every malformed input raises `GdtmFormatError` (a `ValueError`) with a one-line message that names the file,
-key or timestamp and what was expected.
+key or timestamp and what was expected; HDF5 library errors (a truncated or damaged file) are turned into the
+same. Non-finite radar or audio samples (NaN/inf) are a sensor dropout, not an error: that (modality, node) is
+unavailable until its next finite sample (`Frame.nonfinite` names it), so it is masked, never fed as data.
 """
 from __future__ import annotations
 
@@ -56,6 +58,7 @@ RADAR_HW = (256, 16)       # (range bins, Doppler bins), as FL assumes.
 NORMALIZE_MIN = np.array([-1.5, 0.0, -1.5])
 NORMALIZE_MAX = np.array([2.5, 1.0, 2.5])
 CAR_ID = 3                 # 'red_car' in GDTM's name list [node1, node2, node3, red_car, green_car].
+MAX_POSITION_M = 1e4       # A mocap position beyond 10 km is corrupt data (it would overflow float32 cm).
 
 
 class GdtmFormatError(ValueError):
@@ -410,6 +413,9 @@ class Frame:
   node_rot: np.ndarray       # (N, 3, 3) float64 global->local rotation per node (node_ids order).
   node_pos_cm: np.ndarray    # (N, 3) float64 node position, cm.
   sensors: dict
+  # (modality, node) whose latest sample holds NaN/inf: unavailable (absent from `sensors`) until the next
+  # finite sample of that stream.
+  nonfinite: tuple = ()
 
   @property
   def car_xz_cm(self) -> np.ndarray:
@@ -433,11 +439,23 @@ def _open_h5(path: str) -> h5py.File:
   return _limit_metadata_cache(f)
 
 
+H5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError, SystemError)  # What a damaged file raises.
+
+
+def _h5_error(path: str, what: str, e: BaseException) -> GdtmFormatError:
+  """A one-line GdtmFormatError for an HDF5 library error while reading `what` of `path`."""
+  if isinstance(e, GdtmFormatError):
+    return e
+  text = str(e).strip().splitlines()
+  return GdtmFormatError(f"{path} {what}: unreadable (truncated or damaged HDF5?): "
+                         f"{type(e).__name__}: {text[0] if text else ''}")
+
+
 def _parse_keys(keys, path: str) -> np.ndarray:
   """Sorted int64 timestamps of a file's top-level keys; every key must be a 13-digit decimal string."""
   keys = list(keys)
   for k in keys:
-    if len(k) != TIMESTAMP_DIGITS or not k.isdigit() or not k.isascii():
+    if len(k) != TIMESTAMP_DIGITS or not k.isdigit() or not k.isascii() or k[0] == "0":
       raise GdtmFormatError(f"{path}: top-level key {k!r} is not a {TIMESTAMP_DIGITS}-digit millisecond timestamp")
   ts = np.array([int(k) for k in keys], dtype=np.int64)
   ts.sort()  # 13-digit keys: numeric order == h5py's alphabetical order (FL sorts the strings).
@@ -482,15 +500,22 @@ def scan_split(split_dir, node_ids: Sequence[int] = DEFAULT_NODE_IDS,
   stream_ts = {}
   for key, path in files.items():
     with _open_h5(path) as f:
-      names = list(f.keys())
+      try:
+        names = list(f.keys())
+      except H5_ERRORS as e:
+        raise _h5_error(path, "top-level keys", e) from None
       stream_ts[key] = _parse_keys(names, path)
       if names:  # Layout check on one group: /<ts>/mocap, or /<ts>/node_N/... in node files.
         first = names[0]
         want = "mocap" if key[0] == "mocap" else f"node_{key[1]}"
-        obj = f[first]
-        if not isinstance(obj, h5py.Group) or want not in obj:
-          raise GdtmFormatError(f"{path} /{first}: expected a group holding '{want}', found "
-                                f"{sorted(obj.keys()) if isinstance(obj, h5py.Group) else type(obj).__name__}")
+        try:
+          obj = f[first]
+          ok = isinstance(obj, h5py.Group) and want in obj
+          found = sorted(obj.keys()) if isinstance(obj, h5py.Group) else type(obj).__name__
+        except H5_ERRORS as e:
+          raise _h5_error(path, f"/{first}", e) from None
+        if not ok:
+          raise GdtmFormatError(f"{path} /{first}: expected a group holding '{want}', found {found}")
   timestamps = stream_ts[("mocap", 0)]
   if timestamps.size == 0:
     raise GdtmFormatError(f"{files[('mocap', 0)]}: no frames (no /<timestamp>/mocap groups)")
@@ -521,19 +546,24 @@ class _MocapParser:
       if o["type"] == "node":
         if "id" not in o:
           raise GdtmFormatError(f"{where}: a node entry has no field 'id'")
+        if not isinstance(o["id"], int) or isinstance(o["id"], bool):
+          raise GdtmFormatError(f"{where}: node field 'id' {o['id']!r} is not an integer")
         nodes[o["id"]] = o
     cars = [o for o in objs if o["type"] == "truck"]
     if len(cars) != 1:
       raise GdtmFormatError(f"{where}: expected exactly one 'truck' entry (FlexLoc assumes one car), found {len(cars)}")
     car = self._vector(cars[0], "position", 3, f"{where} truck")
+    if np.any(np.abs(car[np.isfinite(car)]) > MAX_POSITION_M):
+      raise GdtmFormatError(f"{where} truck: position {car.tolist()} is outside +-{MAX_POSITION_M:g} m")
     rots, poss = [], []
     for n in self.node_ids:
       o = nodes.get(n - 1)  # GDTM ids are indices into [node1, node2, node3, ...]: node_N has id N-1.
       if o is None:
         raise GdtmFormatError(f"{where}: no node entry with id {n - 1} (for node_{n}); ids found {sorted(nodes)}")
       pos = self._vector(o, "position", 3, f"{where} node id {n - 1}")
-      if not np.all(np.isfinite(pos)):
-        raise GdtmFormatError(f"{where} node id {n - 1}: position {pos.tolist()} is not finite")
+      if not np.all(np.isfinite(pos)) or np.any(np.abs(pos) > MAX_POSITION_M):
+        raise GdtmFormatError(f"{where} node id {n - 1}: position {pos.tolist()} is not finite or outside "
+                              f"+-{MAX_POSITION_M:g} m")
       rot = self._vector(o, "rotation", 9, f"{where} node id {n - 1}")
       key = rot.tobytes()
       if key not in self._checked_rotations:
@@ -552,7 +582,7 @@ class _MocapParser:
       raise GdtmFormatError(f"{where}: missing field '{field}'")
     try:
       v = np.asarray(obj[field], dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
       raise GdtmFormatError(f"{where}: field '{field}' is not a list of numbers: {obj[field]!r}") from None
     if v.shape != (size,):
       raise GdtmFormatError(f"{where}: field '{field}' expected {size} numbers, got shape {v.shape}")
@@ -570,6 +600,8 @@ def _read_raw(f: h5py.File, path: str, ts: int, node: int, key: str):
     oid = h5py.h5o.open(f.id, name.encode())
   except KeyError:  # Missing group or dataset at this timestamp: the stream holds its last value.
     return None
+  except H5_ERRORS as e:
+    raise _h5_error(path, f"/{name}", e) from None
   try:
     if not isinstance(oid, h5py.h5d.DatasetID):
       raise GdtmFormatError(f"{path} /{name}: expected a dataset, found a {type(oid).__name__[:-2].lower()}")
@@ -579,8 +611,10 @@ def _read_raw(f: h5py.File, path: str, ts: int, node: int, key: str):
     out = np.empty(oid.shape, dtype)
     oid.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
     return out
-  except OSError as e:  # A chunk that fails to inflate, a truncated file, ...
-    raise GdtmFormatError(f"{path} /{name}: unreadable dataset: {str(e).splitlines()[0]}") from None
+  except GdtmFormatError:
+    raise
+  except H5_ERRORS as e:  # A chunk that fails to inflate, a truncated file, ...
+    raise _h5_error(path, f"/{name}", e) from None
   finally:
     oid.close()
 
@@ -639,6 +673,7 @@ def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: S
     raw = {}        # (modality, node) -> latest raw value and the timestamp it came from.
     decoded = {}    # (modality, node) -> decoded array of `raw`, made lazily at emission.
     dirty = set()
+    bad = set()     # (modality, node) whose latest sample is non-finite.
     mocap_ts = info.timestamps
     frame_index = 0
     last_finite = None
@@ -654,10 +689,15 @@ def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: S
             dirty.add(k)
       if frame_index >= mocap_ts.shape[0] or mocap_ts[frame_index] != ts:
         continue
-      ds = files[("mocap", 0)].get(f"{ts}/mocap")
-      if not isinstance(ds, h5py.Dataset):
+      try:
+        ds = files[("mocap", 0)].get(f"{ts}/mocap")
+        is_dataset = isinstance(ds, h5py.Dataset)
+        raw_mocap = ds[()] if is_dataset else None
+      except H5_ERRORS as e:
+        raise _h5_error(mocap_path, f"/{ts}/mocap", e) from None
+      if not is_dataset:
         raise GdtmFormatError(f"{mocap_path} /{ts}: expected a dataset 'mocap' (JSON string)")
-      car_m, node_rot, node_pos_m = parse(ds[()], ts)
+      car_m, node_rot, node_pos_m = parse(raw_mocap, ts)
       car_cm = car_m * 100.0
       filled = not np.all(np.isfinite(car_cm))
       if filled:
@@ -670,10 +710,17 @@ def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: S
       for k in dirty:
         value, vts = raw[k]
         where = f"{info.files[k]} /{vts}/node_{k[1]}/{MODALITY_SOURCES[k[0]][1]}"
-        decoded[k] = _decode(k[0], value, where, audio_len, radar_hw)
+        x = _decode(k[0], value, where, audio_len, radar_hw)
+        if k[0] in ("audio", "radar") and not np.isfinite(x).all():
+          decoded.pop(k, None)  # A sensor dropout: unavailable until the next finite sample.
+          bad.add(k)
+        else:
+          decoded[k] = x
+          bad.discard(k)
       dirty.clear()
       yield Frame(index=frame_index, timestamp=int(ts), car_cm=car_cm, car_filled=filled,
-                  node_rot=node_rot, node_pos_cm=node_pos_m * 100.0, sensors=dict(decoded))
+                  node_rot=node_rot, node_pos_cm=node_pos_m * 100.0, sensors=dict(decoded),
+                  nonfinite=tuple(sorted(bad)))
       frame_index += 1
   finally:
     for f in files.values():

@@ -37,7 +37,7 @@ from flexloc_jax import pose as pose_lib
 from flexloc_jax.data import gdtm
 
 # Bump whenever the cached arrays would change for the same inputs and config.
-PIPELINE_VERSION = 1
+PIPELINE_VERSION = 2  # 2: non-finite radar/audio samples are masked (gdtm.Frame.nonfinite), not cached.
 META_FILE = "meta.json"
 VIEWS_FILE = "views.json"
 CHUNK_FRAMES = 64                 # Frames preprocessed per write; bounds build memory.
@@ -379,6 +379,7 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
     rot64 = np.zeros((CHUNK_FRAMES, num_nodes, 3, 3))   # pose7 is computed per chunk from these.
     pos64_cm = np.zeros((CHUNK_FRAMES, num_nodes, 3))
     filled_frames = 0
+    nonfinite = {}  # "modality/node_N" -> frames masked because that stream's latest sample was NaN/inf.
     done = 0
 
     def flush(rows: int) -> None:
@@ -413,6 +414,8 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
       chunk["frame"][row] = fr.index
       chunk["timestamp"][row] = fr.timestamp
       filled_frames += fr.car_filled
+      for m, n in fr.nonfinite:
+        nonfinite[f"{m}/node_{n}"] = nonfinite.get(f"{m}/node_{n}", 0) + 1
       row += 1
       done += 1
       if row == CHUNK_FRAMES:
@@ -423,6 +426,9 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
       flush(row)
     for w in writers.values():
       w.close()
+    if nonfinite:  # Masked, not fed as data; said once per build (the counts are in meta.json).
+      print(f"[cache] {os.path.basename(split_dir)}: masked frames whose latest sample has NaN/inf: " +
+            ", ".join(f"{k} {v}" for k, v in sorted(nonfinite.items())), file=sys.stderr, flush=True)
     elapsed = time.monotonic() - bar.start
     bar.update(done, final=True)
     meta = {
@@ -434,6 +440,7 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
         "view_names": _name_views(grouper.poses, known_views, os.path.basename(split_dir)),
         "modalities": list(modalities),
         "car_filled_frames": int(filled_frames),
+        "nonfinite_masked_frames": nonfinite,
         "build_seconds": elapsed,
         "build_frames_per_s": num_frames / max(elapsed, 1e-9),
         "arrays": {name: {"dtype": np.dtype(dt).str, "shape": list(shape)} for name, (dt, shape) in specs.items()},

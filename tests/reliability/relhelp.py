@@ -1,0 +1,164 @@
+"""Helpers of the fault-injection suite: a simulated tiny dataset, an uninterrupted reference run, and
+bin/train as a subprocess whose stderr lines are timestamped (to signal it at a given moment)."""
+from __future__ import annotations
+
+import os
+import queue
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from flexloc_jax import checkpointing, models, train
+from flexloc_jax import config as config_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+STEPS, EVAL_EVERY = 8, 2
+
+
+@pytest.fixture(scope="session")
+def tiny_root(tmp_path_factory):
+  from flexloc_jax.data import simulate
+  root = str(tmp_path_factory.mktemp("rel-sim") / "tiny")
+  simulate.simulate_dataset(root, preset="tiny", seed=3, progress=False)
+  return root
+
+
+def overrides(root: str, **train_overrides) -> dict:
+  """The config of every run here: tiny, no pretraining, STEPS steps, a checkpoint every EVAL_EVERY."""
+  o = {"data.root": root, "data.simulate_if_missing": False, "pretrain.enabled": False,
+       "train.num_steps": STEPS, "train.eval_every": EVAL_EVERY, "train.log_every": 1}
+  o.update({f"train.{k}": v for k, v in train_overrides.items()})
+  return o
+
+
+def make_config(root: str, **train_overrides):
+  cfg = config_lib.get_config("condconv", "tiny")
+  for key, value in overrides(root, **train_overrides).items():
+    section, name = key.split(".")
+    setattr(cfg[section], name, value)
+  return cfg
+
+
+def train_cmd(workdir: str, root: str, **train_overrides) -> list:
+  return ([sys.executable, os.path.join(ROOT, "bin", "train"), f"--config={ROOT}/configs/condconv.py:tiny",
+           f"--workdir={workdir}"] + [f"--config.{k}={v}" for k, v in overrides(root, **train_overrides).items()])
+
+
+def env() -> dict:
+  return dict(os.environ, PYTHONPATH=ROOT)
+
+
+class Train:
+  """bin/train in a subprocess; `lines` collects (time, stderr line) as they arrive."""
+
+  def __init__(self, cmd):
+    self.proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env(),
+                                 start_new_session=True)
+    self.lines = []
+    self._q = queue.Queue()
+    self._reader = threading.Thread(target=self._read, daemon=True)
+    self._reader.start()
+
+  def _read(self):
+    for line in self.proc.stderr:
+      self._q.put((time.monotonic(), line.rstrip("\n")))
+    self._q.put(None)
+
+  def wait_for(self, predicate, timeout: float = 240.0) -> str:
+    """Blocks until a stderr line satisfies `predicate`; returns it (fails on exit or timeout)."""
+    end = time.monotonic() + timeout
+    while True:
+      try:
+        item = self._q.get(timeout=max(0.01, end - time.monotonic()))
+      except queue.Empty:
+        self.kill()
+        pytest.fail(f"no matching line within {timeout} s; got {self.text()[-2000:]}")
+      if item is None:
+        pytest.fail(f"bin/train exited ({self.proc.wait()}) before the expected line: {self.text()[-2000:]}")
+      self.lines.append(item)
+      if predicate(item[1]):
+        return item[1]
+
+  def finish(self, timeout: float = 240.0) -> int:
+    rc = self.proc.wait(timeout=timeout)
+    self._reader.join(timeout=10)
+    while True:
+      try:
+        item = self._q.get_nowait()
+      except queue.Empty:
+        break
+      if item is not None:
+        self.lines.append(item)
+    return rc
+
+  def signal(self, sig) -> float:
+    self.proc.send_signal(sig)
+    return time.monotonic()
+
+  def kill(self) -> None:
+    if self.proc.poll() is None:
+      self.proc.kill()
+
+  def text(self) -> str:
+    return "\n".join(line for _, line in self.lines)
+
+
+def run_train(workdir: str, root: str, timeout: float = 300.0, **train_overrides) -> subprocess.CompletedProcess:
+  return subprocess.run(train_cmd(workdir, root, **train_overrides), capture_output=True, text=True, env=env(),
+                        timeout=timeout)
+
+
+def abstract_targets(cfg):
+  model = models.build_model(cfg)
+  init = models.init_variables(model, jax.random.key(cfg.seed), cfg)
+  tx = train.make_optimizer(cfg, init["params"], model.spec)
+  return init, {"step": jnp.int32(0), "opt_state": tx.init(init["params"])}
+
+
+def latest_state(workdir: str, cfg):
+  """(model variables, opt, data position, meta) of the workdir's latest checkpoint, read-only."""
+  init, opt = abstract_targets(cfg)
+  mngr = checkpointing._manager(os.path.join(workdir, "checkpoints"), 1, create=False)
+  try:
+    step = checkpointing.intact_steps(os.path.join(workdir, "checkpoints"))[0]
+    assert checkpointing.verify(os.path.join(workdir, "checkpoints", str(step))) is None
+    model, o, data, meta = checkpointing._restore_step(mngr, os.path.join(workdir, "checkpoints", str(step)), step,
+                                                       init, opt)
+  finally:
+    mngr.close()
+  return model, o, data, meta
+
+
+def assert_same_state(a_workdir: str, b_workdir: str, cfg) -> None:
+  """The latest checkpoints of two workdirs hold the same step, data position and (to float tolerance)
+  parameters, batch statistics and optimizer state."""
+  ma, oa, da, _ = latest_state(a_workdir, cfg)
+  mb, ob, db, _ = latest_state(b_workdir, cfg)
+  assert int(oa["step"]) == int(ob["step"]) and da == db
+  for x, y in zip(jax.tree.leaves((ma, oa)), jax.tree.leaves((mb, ob))):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+
+
+@pytest.fixture(scope="session")
+def reference(tiny_root, tmp_path_factory):
+  """An uninterrupted run of the suite's config (in-process); its workdir is read-only for the tests."""
+  workdir = str(tmp_path_factory.mktemp("rel-ref") / "run")
+  train.train_and_evaluate(make_config(tiny_root), workdir)
+  return workdir
+
+
+@pytest.fixture
+def copy_of(tmp_path):
+  def copy(workdir: str, name: str = "copy") -> str:
+    dst = str(tmp_path / name)
+    shutil.copytree(workdir, dst)
+    return dst
+  return copy

@@ -1,0 +1,122 @@
+"""Numerical faults (NaN/inf loss, exploding gradients, injected through config test hooks) stop training with a
+clear message and leave the last good checkpoint the latest; gradient clipping; config faults get one line
+before any compute."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from relhelp import ROOT, env, latest_state, make_config, train_cmd
+from flexloc_jax import checkpointing, models, train
+
+
+@pytest.mark.parametrize("hook, stop_step, needle", [
+    ({"fault_nan_step": 5}, 5, "step 5: non-finite loss (nan)"),
+    ({"fault_grad_scale_step": 3}, 3, "step 3: exploding gradients (global norm"),
+])
+def test_numerical_fault_stops_and_keeps_last_good_checkpoint(tiny_root, reference, tmp_path, hook, stop_step,
+                                                               needle):
+  workdir = str(tmp_path / "run")
+  cfg = make_config(tiny_root, **hook)
+  with pytest.raises(FloatingPointError) as e:
+    train.train_and_evaluate(cfg, workdir)
+  msg = str(e.value)
+  good = stop_step - stop_step % 2
+  assert needle in msg and f"the last good checkpoint (step {good}) is kept" in msg and "\n" not in msg
+  ckpt = os.path.join(workdir, "checkpoints")
+  assert checkpointing.intact_steps(ckpt) == sorted(range(2, good + 1, 2), reverse=True)[:2]
+  assert sorted(os.listdir(ckpt)) == sorted(str(s) for s in checkpointing.intact_steps(ckpt))  # nothing partial
+  # The kept checkpoint is the good state: equal to the reference run's state at that step.
+  ref_cfg = make_config(tiny_root, num_steps=good)
+  ref = str(tmp_path / "ref")
+  train.train_and_evaluate(ref_cfg, ref)
+  ma, oa, _, _ = latest_state(workdir, cfg)
+  mb, ob, _, _ = latest_state(ref, cfg)
+  assert int(oa["step"]) == int(ob["step"]) == good
+  for x, y in zip(jax.tree.leaves(ma), jax.tree.leaves(mb)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+
+
+def test_bin_train_numerical_fault_is_one_line_exit_1(tiny_root, tmp_path):
+  # The same hook value as above, so the compiled step is shared through the persistent XLA cache.
+  out = subprocess.run(train_cmd(str(tmp_path / "run"), tiny_root, fault_grad_scale_step=3), capture_output=True,
+                       text=True, env=env(), timeout=300)
+  assert out.returncode == 1
+  last = out.stderr.strip().splitlines()[-1]
+  assert last.startswith("error: step 3: exploding gradients") and "max_grad_norm" in last
+
+
+def test_gradient_clipping_in_config_clips_the_global_norm():
+  """train.grad_clip_norm clips the global norm of the trainable gradients before Adam: after one step with
+  huge gradients Adam's first moment is 0.1 * the clipped gradient (norm 0.1 * clip), else 0.1 * the raw one."""
+  cfg = make_config("unused")
+  model = models.build_model(cfg)
+  params = models.init_variables(model, jax.random.key(0), cfg)["params"]
+  grads = jax.tree.map(lambda p: jnp.full_like(p, 1e3), params)
+  norms = {}
+  for clip in (0.0, 2.0):
+    cfg.train.grad_clip_norm = clip
+    tx = train.make_optimizer(cfg, params, model.spec)
+    _, state = tx.update(grads, tx.init(params), params)
+    adam = [s for s in jax.tree.leaves(state, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
+            if isinstance(s, optax.ScaleByAdamState)]
+    norms[clip] = float(optax.global_norm([s.mu for s in adam]))
+  np.testing.assert_allclose(norms[2.0], 0.1 * 2.0, rtol=1e-4)
+  assert norms[0.0] > 1e3
+
+
+@pytest.mark.parametrize("key, value, needle", [
+    ("model.radar_patch", (16, 5), "config.model.radar_patch (16, 5) does not divide config.data.radar_hw"),
+    ("model.radar_patch", (0, 4), "config.model.radar_patch: expected two positive integers"),
+    ("data.radar_hw", (250, 16), "does not divide config.data.radar_hw (250, 16)"),
+    ("data.camera_hw", (4, 6), "config.data.camera_hw (4, 6): ResNet-18 needs inputs of at least 8x8"),
+    ("data.depth_hw", (-1, 32), "config.data.depth_hw: expected two positive integers"),
+    ("model.audio_pos_len", 10, "config.model.audio_pos_len 10 <"),
+    ("model.audio_hop", 0, "config.model.audio_hop: expected >= 1"),
+    ("train.batch_size", 0, "config.train.batch_size: expected >= 1"),
+    ("train.eval_every", 0, "config.train.eval_every: expected >= 1"),
+    ("train.log_every", 0, "config.train.log_every: expected >= 1"),
+    ("train.keep_checkpoints", 0, "config.train.keep_checkpoints: expected >= 1"),
+    ("train.learning_rate", float("nan"), "config.train.learning_rate: expected a finite value > 0"),
+    ("train.fault_kill_in_save_phase", "later", "config.train.fault_kill_in_save_phase"),
+    ("pretrain.modalities", ("camera",), "config.pretrain.modalities: expected transformer modalities"),
+    ("data.modalities", ("camera", "sonar"), "config.data.modalities: unknown ['sonar']"),
+    ("data.root", "/nonexistent/flexloc-data", "config.data.root: /nonexistent/flexloc-data does not exist"),
+])
+def test_config_fault_is_one_line_before_any_compute(tiny_root, tmp_path, key, value, needle):
+  cfg = make_config(tiny_root)
+  section, name = key.split(".")
+  setattr(cfg[section], name, value)
+  cfg.pretrain.enabled = section == "pretrain"
+  workdir = str(tmp_path / "run")
+  t0 = time.monotonic()
+  with pytest.raises((ValueError, OSError)) as e:
+    train.train_and_evaluate(cfg, workdir)
+  assert needle in str(e.value) and "\n" not in str(e.value), str(e.value)
+  assert time.monotonic() - t0 < 5  # no compile, no data
+  assert not os.path.exists(workdir)  # refused before the workdir is even created
+
+
+def test_bin_train_config_faults_one_line(tiny_root, tmp_path):
+  """Through bin/train: an unknown key (exit 2), and a batch size that does not divide the 4 devices (exit 1)."""
+  workdir = str(tmp_path / "run")
+  unknown = subprocess.run(train_cmd(workdir, tiny_root) + ["--config.train.lerning_rate=1"], capture_output=True,
+                           text=True, env=env(), timeout=120)
+  lines = unknown.stderr.strip().splitlines()
+  assert unknown.returncode == 2 and len(lines) == 1, lines
+  assert lines[0].startswith("error: unknown config key") and "lerning_rate" in lines[0]
+  four = dict(env(), XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  indivisible = subprocess.run(train_cmd(workdir, tiny_root, batch_size=6), capture_output=True, text=True, env=four,
+                               timeout=120)
+  lines = indivisible.stderr.strip().splitlines()
+  assert indivisible.returncode == 1 and len(lines) == 1, lines
+  assert lines[0].startswith("error: config.train.batch_size 6 does not divide by the 4 devices")
+  assert not os.path.exists(workdir)
