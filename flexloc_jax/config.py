@@ -59,7 +59,11 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m = c.model = ml_collections.ConfigDict()
   m.conditioning = conditioning      # none | condconv | cln | condconv+cln | pose_token | cross_attention | late
   paper = size == "paper"
-  # ResNet-18 for camera and depth (two separate copies).
+  # Camera and depth backbones (two separate copies): the reference's ResNet-18, or an all-transformer
+  # ViT over image patches (the paper also evaluates transformer backbones). `cpu` uses the ViT: on a CPU
+  # XLA's convolutions at 16 channels run at a fraction of the matmul rate (bin/bench, README Performance).
+  m.image_backbone = "vit" if size == "cpu" else "resnet18"  # resnet18 | vit
+  m.image_patch = (16, 16)           # ImageViT patch (H, W): cpu camera 64x112 -> 28 tokens, depth 48x64 -> 12.
   m.resnet_width = {"tiny": 8, "cpu": 16, "paper": 64}[size]  # Stem width; stages are 1x, 2x, 4x, 8x.
   m.resnet_frozen_stages = 2 if paper else 0  # Frozen: stem + layer1..layerK (reference freezes K=2).
   m.resnet_features = 8 * m.resnet_width      # Output feature width (512 at paper size).
@@ -71,7 +75,9 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.vit_mlp = 3 * m.vit_dim                                    # Feed-forward hidden width (reference 3x).
   m.dropout = 0.2 if paper else 0.1   # Attention / FF dropout in every transformer.
   m.emb_dropout = 0.2 if paper else 0.1  # Dropout after the patch + position embedding.
-  m.radar_patch = (16, 4)            # ViT patch (range, Doppler): 256x16 -> 16x4 = 64 patches.
+  # ViT patch (range, Doppler). Reference: 16x4 -> 64 patches. cpu: 16x16, one token per 16 range bins
+  # over all Doppler bins -> 16 tokens (a quarter of the attention and MLP cost).
+  m.radar_patch = (16, 16) if size == "cpu" else (16, 4)
   m.audio_window = 88                # Audio window length in samples.
   m.audio_hop = 44                   # Audio hop: (1056 - 88) / 44 + 1 = 23 windows.
   m.audio_pos_len = 65 if paper else 24  # Positional table rows (reference keeps 65, uses 24).
@@ -91,6 +97,7 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.head_hidden = m.token_dim        # Gaussian head hidden width (two distinct layers).
   m.mean_scale_cm = 200.0            # Mean = (sigmoid - 0.5) * 2 * scale: predictions span +-200 cm.
   m.imagenet_weights = ""            # torchvision ResNet-18 state dict (.safetensors or .pth) for camera/depth.
+  m.skip_dropped = True              # Skip a modality's encoder (lax.cond) when no sample of the batch has it.
   # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.
   m.late_mean_scale_cm = (400.0, 150.0, 400.0)  # Local-frame (x, y, z) mean range in cm.
 
@@ -139,4 +146,6 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   s.param_rules = "replicated"       # Parameter layout (sharding.PARAM_RULES): 'replicated', or 'fsdp' (adapter
                                      # and fusion-encoder kernels split on their largest divisible axis).
   s.param_axis = "data"              # Mesh axis that `param_rules` splits parameters over.
+  s.host_devices = -1                # Single-process CPU runs: XLA host devices, one batch shard each (-1: one per
+                                     # core, capped to divide the batch sizes; 1: one device). About 2x on 2 cores.
   return c

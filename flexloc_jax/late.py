@@ -91,15 +91,15 @@ class LateFusion(nn.Module):
       avail = modality_mask[:, :, mi].reshape(b * n)                   # (B*N,)
       x = inputs[modality]
       x = x.reshape((b * n,) + x.shape[2:])
-      # Missing inputs become zeros before any layer (as in FlexLoc): their values cannot leak.
-      x = jnp.where(avail.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros((), x.dtype))
-      x = models.prepare_input(modality, x)
-      if modality in models.IMAGE_MODALITIES:
-        feat = self._backbone(modality)(x, train=train, sample_weight=avail)
-      else:
-        feat = self._backbone(modality)(x, train=train)
-      tok = Adapter(s.adapter_hidden, s.token_dim, name=f"{modality}_adapter")(feat)    # (B*N, D)
-      mean, cov = LocalGaussianHead(s.head_hidden, tuple(self.mean_scale_cm), name=f"{modality}_head")(tok)
+
+      def observe(mdl, x, avail, modality=modality):
+        # The same backbone modules and names as the early model (masked inputs zeroed before any layer).
+        feat = models.encode_features(mdl.spec, modality, x, avail, train=train)
+        tok = Adapter(s.adapter_hidden, s.token_dim, name=f"{modality}_adapter")(feat)  # (B*N, D)
+        return LocalGaussianHead(s.head_hidden, tuple(mdl.mean_scale_cm), name=f"{modality}_head")(tok)
+
+      shapes = (jax.ShapeDtypeStruct((b * n, 3), jnp.float32), jax.ShapeDtypeStruct((b * n, 3, 3), jnp.float32))
+      mean, cov = models.skip_if_absent(self, s, jnp.any(avail), observe, shapes, x, avail)
       means.append(mean.reshape(b, n, 3))
       covs.append(cov.reshape(b, n, 3, 3))
     return {"local_mean": jnp.stack(means, 2), "local_cov": jnp.stack(covs, 2)}

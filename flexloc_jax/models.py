@@ -27,7 +27,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from flexloc_jax.nn.backbones import AudioEncoder, RadarViT, ResNet18, TransformerSpec, resnet_frozen_prefixes
+from flexloc_jax.nn.backbones import (AudioEncoder, ImageViT, RadarViT, ResNet18, TransformerSpec,
+                                     resnet_frozen_prefixes)
 from flexloc_jax.nn.conditional import CondConvHyperNet, PoseExpand, cond_conv1d
 from flexloc_jax.nn import heads
 from flexloc_jax.nn.heads import Adapter, GaussianHead
@@ -44,6 +45,11 @@ class ModelSpec:
   """Everything the model needs from the config, hashable (a Flax module attribute)."""
   conditioning: str = "condconv"
   modalities: Sequence[str] = ("camera", "depth", "audio", "radar")
+  image_backbone: str = "resnet18"   # camera/depth backbone: 'resnet18' or 'vit' (ImageViT)
+  image_patch: Sequence[int] = (16, 16)
+  camera_hw: Sequence[int] = (270, 480)
+  depth_hw: Sequence[int] = (120, 160)
+  radar_hw: Sequence[int] = (256, 16)
   resnet_width: int = 64
   resnet_frozen_stages: int = 2
   vit: TransformerSpec = TransformerSpec()
@@ -60,6 +66,7 @@ class ModelSpec:
   pose_expand_hidden: int = 16
   head_hidden: int = 256
   mean_scale_cm: float = 200.0
+  skip_dropped: bool = True  # Skip (lax.cond) a modality's encoder when no sample of the batch has it.
 
   @property
   def condconv(self) -> bool:
@@ -73,6 +80,18 @@ class ModelSpec:
   def tokens_per_slot(self) -> int:
     return self.num_kernels if self.condconv else 1
 
+  def token_backbone(self, modality: str) -> bool:
+    """True when the modality's backbone is a transformer (has tokens a pose token / context can join)."""
+    return modality not in IMAGE_MODALITIES or self.image_backbone == "vit"
+
+  def slot_tokens(self, modality: str) -> int:
+    """Fusion tokens one (modality, node) slot contributes."""
+    if self.condconv:
+      return self.num_kernels
+    if self.conditioning == "pose_token" and not self.token_backbone(modality):
+      return 2
+    return 1
+
   @classmethod
   def from_config(cls, config) -> "ModelSpec":
     m = config.model
@@ -82,11 +101,24 @@ class ModelSpec:
     unknown = set(config.data.modalities) - {"camera", "depth", "audio", "radar"}
     if unknown:
       raise ValueError(f"config.data.modalities: unknown {sorted(unknown)}; expected camera/depth/audio/radar")
+    if m.image_backbone not in ("resnet18", "vit"):
+      raise ValueError(f"config.model.image_backbone: {m.image_backbone!r}; expected 'resnet18' or 'vit'")
+    d = config.data
+    if m.image_backbone == "vit":
+      for name, hw in (("camera_hw", d.camera_hw), ("depth_hw", d.depth_hw)):
+        if hw[0] % m.image_patch[0] or hw[1] % m.image_patch[1]:
+          raise ValueError(f"config.data.{name} {tuple(hw)} is not divisible by config.model.image_patch "
+                           f"{tuple(m.image_patch)}")
+    if d.radar_hw[0] % m.radar_patch[0] or d.radar_hw[1] % m.radar_patch[1]:
+      raise ValueError(f"config.data.radar_hw {tuple(d.radar_hw)} is not divisible by config.model.radar_patch "
+                       f"{tuple(m.radar_patch)}")
     vit = TransformerSpec(m.vit_dim, m.vit_depth, m.vit_heads, m.vit_dim_head, m.vit_mlp, m.dropout,
                           m.emb_dropout, pos_len=0)
     fusion = TransformerSpec(m.token_dim, m.fusion_depth, m.fusion_heads, m.fusion_dim_head, m.fusion_mlp,
                              m.dropout, 0.0, pos_len=0)
     return cls(conditioning=m.conditioning, modalities=tuple(config.data.modalities),
+               image_backbone=m.image_backbone, image_patch=tuple(m.image_patch), camera_hw=tuple(d.camera_hw),
+               depth_hw=tuple(d.depth_hw), radar_hw=tuple(d.radar_hw), skip_dropped=bool(m.skip_dropped),
                resnet_width=m.resnet_width, resnet_frozen_stages=m.resnet_frozen_stages, vit=vit,
                audio_pos_len=m.audio_pos_len, radar_patch=tuple(m.radar_patch), audio_window=m.audio_window,
                audio_hop=m.audio_hop, adapter_hidden=m.adapter_hidden, token_dim=m.token_dim, fusion=fusion,
@@ -105,23 +137,87 @@ def prepare_input(modality: str, x: jax.Array) -> jax.Array:
   return x.astype(jnp.float32)
 
 
+def _tokens(hw, patch) -> int:
+  return (hw[0] // patch[0]) * (hw[1] // patch[1])
+
+
 def make_backbone(spec: ModelSpec, modality: str) -> nn.Module:
   """The backbone of `modality`, named `<modality>_backbone`. Call it inside a compact method; every model
   (early fusion, late fusion) builds its backbones here, so pretrained and ImageNet weights share one layout."""
+  name = f"{modality}_backbone"
   if modality in IMAGE_MODALITIES:
-    return ResNet18(spec.resnet_width, name=f"{modality}_backbone")
+    if spec.image_backbone == "vit":
+      hw = spec.camera_hw if modality == "camera" else spec.depth_hw
+      return ImageViT(dataclasses.replace(spec.vit, pos_len=_tokens(hw, spec.image_patch) + 1), spec.image_patch,
+                      name=name)
+    return ResNet18(spec.resnet_width, name=name)
   if modality == "radar":
-    return RadarViT(dataclasses.replace(spec.vit, pos_len=65), spec.radar_patch, name="radar_backbone")
+    # pos_len = patches + 1: 65 at the reference's 256x16 map and 16x4 patches.
+    return RadarViT(dataclasses.replace(spec.vit, pos_len=_tokens(spec.radar_hw, spec.radar_patch) + 1),
+                    spec.radar_patch, name=name)
   return AudioEncoder(dataclasses.replace(spec.vit, pos_len=spec.audio_pos_len), spec.audio_window,
-                      spec.audio_hop, name="audio_backbone")
+                      spec.audio_hop, name=name)
+
+
+def encode_features(spec: ModelSpec, modality: str, x, avail, *, train: bool, **kw):
+  """Masked host input of one modality (B*N, ...) -> backbone features (B*N, F). Masked rows become zeros
+  before any layer (their values, even NaN, cannot reach the output) and stay out of BatchNorm statistics.
+  Call inside a compact method: the backbone is created in the calling module."""
+  x = jnp.where(avail.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros((), x.dtype))
+  x = prepare_input(modality, x)
+  if modality in IMAGE_MODALITIES and spec.image_backbone == "resnet18":
+    kw["sample_weight"] = avail
+  return make_backbone(spec, modality)(x, train=train, **kw)
+
+
+def skip_if_absent(mdl: nn.Module, spec: ModelSpec, present, fn, out_shapes, *operands):
+  """`fn(mdl, *operands)`, or zeros shaped like `out_shapes` without running `fn` when `present` (a traced
+  bool scalar) is False: a modality that no sample of the batch has (dropped by per-batch modality dropout,
+  or missing) costs nothing, forward and backward (`jax.lax.cond` through `flax.linen.cond`). Its outputs
+  are masked downstream either way, so the result is the same as running `fn`. Initialisation always runs
+  `fn` (it creates the parameters)."""
+  if mdl.is_initializing() or not spec.skip_dropped:
+    return fn(mdl, *operands)
+  zeros = lambda _mdl, *_: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), out_shapes)
+  return nn.cond(present, fn, zeros, mdl, *operands)
+
+
+def encode_slot(spec: ModelSpec, modality: str, x, avail, pose, *, train: bool):
+  """One modality of every (sample, node) -> its fusion tokens (B*N, slot_tokens, D): backbone, adapter and
+  the modality's pose conditioning. Call inside a module method: submodules are created in that module
+  under their usual names (a function, not a method, so that `flax.linen.cond` can lift it)."""
+  s = spec
+  kw = {}
+  if s.cln:
+    num = ResNet18.NUM_CLN_LAYERS if not s.token_backbone(modality) else \
+        TransformerEncoder.num_cln_layers(s.vit.depth)
+    kw["cln"] = PoseExpand(num, s.pose_expand_hidden, name=f"{COND_PREFIX}expand_{modality}")(pose)
+  if s.token_backbone(modality) and s.conditioning in ("pose_token", "cross_attention"):
+    emb = Linear(s.vit.dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)  # (B*N, dim)
+    kw["pose_token" if s.conditioning == "pose_token" else "pose_context"] = \
+        emb if s.conditioning == "pose_token" else emb[:, None]
+  feat = encode_features(s, modality, x, avail, train=train, **kw)
+  tok = Adapter(s.adapter_hidden, s.token_dim, name=f"{modality}_adapter")(feat)  # (B*N, D)
+  if not s.token_backbone(modality) and s.conditioning in ("pose_token", "cross_attention"):
+    # ResNet backbones have no tokens to extend, so their pose enters at the adapter token instead:
+    # one cross-attention to the pose embedding (cross_attention) or an extra fusion token (pose_token).
+    emb = Linear(s.token_dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)[:, None]  # (B*N, 1, D)
+    if s.conditioning == "cross_attention":
+      tok = tok + Attention(s.fusion.heads, s.fusion.dim_head, s.fusion.dropout,
+                            name=f"{COND_PREFIX}xattn_{modality}")(
+                                layer_norm(tok[:, None]), train=train, context=emb)[:, 0]
+      return tok[:, None]
+    return jnp.concatenate([tok[:, None], emb], axis=1)             # (B*N, 2, D)
+  if s.condconv:
+    kernels, biases = CondConvHyperNet(s.num_kernels, s.kernel_size, s.hyper_hidden,
+                                       name=f"{COND_PREFIX}hyper_{modality}")(pose)
+    return cond_conv1d(tok, kernels, biases)                        # (B*N, K, D)
+  return tok[:, None]                                               # (B*N, 1, D)
 
 
 class FlexLoc(nn.Module):
   """Early fusion of all (modality, node) inputs with optional pose conditioning (see module docstring)."""
   spec: ModelSpec
-
-  def _backbone(self, modality: str):
-    return make_backbone(self.spec, modality)
 
   @nn.compact
   def __call__(self, inputs, pose7, modality_mask, *, train: bool = False):
@@ -130,47 +226,16 @@ class FlexLoc(nn.Module):
     if modality_mask.shape != (b, n, len(s.modalities)):
       raise ValueError(f"modality_mask: expected {(b, n, len(s.modalities))}, got {modality_mask.shape}")
     pose = pose7.reshape(b * n, 7).astype(jnp.float32)                 # (B*N, 7) nodes folded into batch
-    k = s.tokens_per_slot
     tokens, token_mask = [], []
     for mi, modality in enumerate(s.modalities):
       avail = modality_mask[:, :, mi].reshape(b * n)                    # (B*N,)
       x = inputs[modality]
       x = x.reshape((b * n,) + x.shape[2:])
-      # Masked inputs become zeros before any layer: their values (even NaN) cannot reach the output.
-      x = jnp.where(avail.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros((), x.dtype))
-      x = prepare_input(modality, x)
-      kw = {}
-      if s.cln:
-        num = ResNet18.NUM_CLN_LAYERS if modality in IMAGE_MODALITIES else \
-            TransformerEncoder.num_cln_layers(s.vit.depth)
-        kw["cln"] = PoseExpand(num, s.pose_expand_hidden, name=f"{COND_PREFIX}expand_{modality}")(pose)
-      if modality not in IMAGE_MODALITIES and s.conditioning in ("pose_token", "cross_attention"):
-        emb = Linear(s.vit.dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)  # (B*N, dim)
-        kw["pose_token" if s.conditioning == "pose_token" else "pose_context"] = \
-            emb if s.conditioning == "pose_token" else emb[:, None]
-      if modality in IMAGE_MODALITIES:
-        feat = self._backbone(modality)(x, train=train, sample_weight=avail, **kw)
-      else:
-        feat = self._backbone(modality)(x, train=train, **kw)
-      tok = Adapter(s.adapter_hidden, s.token_dim, name=f"{modality}_adapter")(feat)  # (B*N, D)
-      if modality in IMAGE_MODALITIES and s.conditioning in ("pose_token", "cross_attention"):
-        # ResNet backbones have no tokens to extend, so their pose enters at the adapter token instead:
-        # one cross-attention to the pose embedding (cross_attention) or an extra fusion token (pose_token).
-        emb = Linear(s.token_dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)[:, None]  # (B*N, 1, D)
-        if s.conditioning == "cross_attention":
-          tok = tok + Attention(s.fusion.heads, s.fusion.dim_head, s.fusion.dropout,
-                                name=f"{COND_PREFIX}xattn_{modality}")(
-                                    layer_norm(tok[:, None]), train=train, context=emb)[:, 0]
-          tok = tok[:, None]
-        else:
-          tok = jnp.concatenate([tok[:, None], emb], axis=1)           # (B*N, 2, D)
-      elif s.condconv:
-        kernels, biases = CondConvHyperNet(s.num_kernels, s.kernel_size, s.hyper_hidden,
-                                           name=f"{COND_PREFIX}hyper_{modality}")(pose)
-        tok = cond_conv1d(tok, kernels, biases)                         # (B*N, K, D)
-      else:
-        tok = tok[:, None]                                              # (B*N, 1, D)
-      kt = tok.shape[1]
+      kt = s.slot_tokens(modality)
+      encode = lambda mdl, x, avail, pose, modality=modality: encode_slot(mdl.spec, modality, x, avail, pose,
+                                                                           train=train)
+      tok = skip_if_absent(self, s, jnp.any(avail), encode,
+                           jax.ShapeDtypeStruct((b * n, kt, s.token_dim), jnp.float32), x, avail, pose)
       tokens.append(tok.reshape(b, n * kt, s.token_dim))                # node-major, then kernel
       token_mask.append(jnp.repeat(modality_mask[:, :, mi], kt, axis=1))  # (B, N*kt)
     tokens = jnp.concatenate(tokens, axis=1)                            # (B, T, D), modality-major

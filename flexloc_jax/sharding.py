@@ -106,6 +106,31 @@ def _first_collective() -> None:
   barrier("flexloc: all processes joined")
 
 
+HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
+
+
+def set_host_devices(count: int = -1, batch_sizes: Sequence[int] = ()) -> int:
+  """Makes XLA's CPU backend expose `count` host devices (-1: one per core), so the data-parallel mesh puts
+  one shard of each batch on every core: XLA's CPU convolutions and small matmuls barely use a second
+  core within one program. With -1 the count is capped to the largest one that divides every batch size in
+  `batch_sizes`. Must run before the first jax computation; returns the count in force. It does nothing
+  (and returns 0) when XLA_FLAGS already sets the count, when `count` is 1, or when a jax backend already
+  exists. Only the host platform is affected: on a GPU machine the mesh still uses the GPUs.
+  """
+  flags = os.environ.get("XLA_FLAGS", "")
+  if HOST_DEVICE_FLAG in flags or count == 1:
+    return 0
+  from jax._src import xla_bridge
+  if getattr(xla_bridge, "_backends", None):
+    return 0
+  if count < 0:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    count = max(c for c in range(1, cores + 1) if all(b % c == 0 for b in batch_sizes))
+  if count > 1:
+    os.environ["XLA_FLAGS"] = f"{flags} {HOST_DEVICE_FLAG}={count}".strip()
+  return count
+
+
 def is_primary() -> bool:
   """Process 0: the only one that writes logs, metrics and reports."""
   return jax.process_index() == 0

@@ -107,6 +107,7 @@ def make_train_step(model: models.FlexLoc, config, tx: optax.GradientTransformat
   num_modalities = len(model.spec.modalities)
 
   def train_step(state: TrainState, batch, rng):
+    trainable = models.frozen_mask(state.params, model.spec)  # static bools, from the parameter names
     keep_rng, dropout_rng = jax.random.split(rng)
     b = batch["target"].shape[0]
     keep = draw_modality_keep(keep_rng, b if t.per_sample_dropout else 1, num_modalities, t.modality_keep_prob)
@@ -116,6 +117,9 @@ def make_train_step(model: models.FlexLoc, config, tx: optax.GradientTransformat
     inputs = {k: batch[k] for k in model.spec.modalities}
 
     def loss_fn(params):
+      # Frozen stages get no weight gradients: stop_gradient lets XLA drop their backward entirely (with
+      # the stem and layer1..K frozen, nothing before layer K+1 needs a gradient at all).
+      params = jax.tree.map(lambda p, keep: p if keep else jax.lax.stop_gradient(p), params, trainable)
       outputs, updates = model.apply(
           {"params": params, "batch_stats": state.batch_stats}, inputs, batch["pose7"], mask, train=True,
           rngs={"dropout": dropout_rng}, mutable=["batch_stats"])

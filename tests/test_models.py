@@ -210,3 +210,37 @@ def test_summary_binary_prints_json():
                        capture_output=True, text=True, env=env)
   assert bad.returncode != 0 and "unknown config key nope" in bad.stderr
   assert len(bad.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("cond,image_backbone", [("condconv", "resnet18"), ("cln", "vit"), ("late", "vit")])
+def test_skipping_dropped_modalities_changes_nothing(cond, image_backbone):
+  """lax.cond-skipped encoders (model.skip_dropped) give the same loss, gradients and BatchNorm updates as
+  running every encoder on zeroed inputs, when whole modalities are dropped from the batch."""
+  results = []
+  for skip in (True, False):
+    cfg = config_lib.get_config(cond, "tiny")
+    cfg.model.skip_dropped, cfg.model.image_backbone, cfg.model.image_patch = skip, image_backbone, (8, 8)
+    model = models.build_model(cfg)
+    variables = models.init_variables(model, jax.random.key(0), cfg)
+    inputs, pose, mask = _random_batch(cfg)
+    mask = mask.at[:, :, 1].set(False).at[:, :, 2].set(False)  # depth and audio dropped for the whole batch
+    n = cfg.data.num_nodes
+    batch = {"target": jnp.ones((B, 2)) * 30.0, "node_rot": jnp.broadcast_to(jnp.eye(3), (B, n, 3, 3)),
+             "node_pos": jnp.ones((B, n, 3)) * 100.0}
+
+    def loss(p):
+      out, upd = model.apply({**variables, "params": p}, inputs, pose, mask, train=True,
+                             rngs={"dropout": jax.random.key(1)}, mutable=["batch_stats"])
+      value, _ = models.training_loss(model.spec, out, batch, mask, jnp.ones(B, bool), 0.05)
+      return value, (models.global_gaussian(model.spec, out, batch, mask), upd)
+
+    results.append(jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"]))
+  for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1])):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+
+
+def test_image_vit_backbone_rejects_indivisible_patch():
+  cfg = config_lib.get_config("condconv", "tiny")
+  cfg.model.image_backbone, cfg.model.image_patch = "vit", (5, 8)
+  with pytest.raises(ValueError, match="camera_hw .* not divisible by config.model.image_patch"):
+    models.build_model(cfg)

@@ -1,6 +1,6 @@
 """Numerical parity of the torchvision ResNet-18 loader (flexloc_jax.torch_weights) against torch itself.
 
-A torchvision-style ResNet-18 is written here in plain torch (torchvision is not a dependency), with the exact
+A torchvision-style ResNet-18 in plain torch (flexloc_jax.torch_resnet) (torchvision is not a dependency), with the exact
 torchvision state-dict key names. Its random weights and randomised BatchNorm statistics/affine are saved as
 .safetensors (written by hand with struct + json + numpy, so no `safetensors` package is needed) and as .pth,
 loaded into our Flax ResNet18 and compared on the same input: eval mode (running statistics) and one
@@ -23,62 +23,10 @@ from flexloc_jax import config as config_lib  # noqa: E402
 from flexloc_jax import models  # noqa: E402
 from flexloc_jax import torch_weights  # noqa: E402
 from flexloc_jax.nn.backbones import ResNet18  # noqa: E402
+from flexloc_jax.torch_resnet import TorchResNet18  # noqa: E402
 
 INPUT_NCHW = (2, 3, 64, 96)
 RTOL = 1e-4  # max |ours - torch| / max |torch|
-
-
-# ---------------------------------------------------------------- torchvision-style ResNet-18 in plain torch
-class TorchBasicBlock(tnn.Module):
-  expansion = 1
-
-  def __init__(self, inplanes, planes, stride=1):
-    super().__init__()
-    self.conv1 = tnn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
-    self.bn1 = tnn.BatchNorm2d(planes)
-    self.relu = tnn.ReLU(inplace=True)
-    self.conv2 = tnn.Conv2d(planes, planes, 3, 1, 1, bias=False)
-    self.bn2 = tnn.BatchNorm2d(planes)
-    self.downsample = None
-    if stride != 1 or inplanes != planes:
-      self.downsample = tnn.Sequential(tnn.Conv2d(inplanes, planes, 1, stride, bias=False),
-                                       tnn.BatchNorm2d(planes))
-
-  def forward(self, x):
-    identity = x if self.downsample is None else self.downsample(x)
-    out = self.relu(self.bn1(self.conv1(x)))
-    out = self.bn2(self.conv2(out))
-    return self.relu(out + identity)
-
-
-class TorchResNet18(tnn.Module):
-  def __init__(self, num_classes=1000):
-    super().__init__()
-    self.conv1 = tnn.Conv2d(3, 64, 7, 2, 3, bias=False)
-    self.bn1 = tnn.BatchNorm2d(64)
-    self.relu = tnn.ReLU(inplace=True)
-    self.maxpool = tnn.MaxPool2d(3, 2, 1)
-    self.inplanes = 64
-    self.layer1 = self._make_layer(64, 1)
-    self.layer2 = self._make_layer(128, 2)
-    self.layer3 = self._make_layer(256, 2)
-    self.layer4 = self._make_layer(512, 2)
-    self.avgpool = tnn.AdaptiveAvgPool2d((1, 1))
-    self.fc = tnn.Linear(512, num_classes)
-
-  def _make_layer(self, planes, stride):
-    blocks = [TorchBasicBlock(self.inplanes, planes, stride), TorchBasicBlock(planes, planes, 1)]
-    self.inplanes = planes
-    return tnn.Sequential(*blocks)
-
-  def features(self, x):
-    """The pooled 512-d features (torchvision's forward up to, not including, fc)."""
-    x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-    x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
-    return torch.flatten(self.avgpool(x), 1)
-
-  def forward(self, x):
-    return self.fc(self.features(x))
 
 
 def _torch_model(seed=0):

@@ -2,6 +2,7 @@
 
 Every backbone maps one (sample, node) input to one feature vector; the model folds nodes into the batch.
   ResNet18     (B, H, W, 3) float      -> (B, 8 * width)      torchvision resnet18 without fc
+  ImageViT     (B, H, W, 3) float      -> (B, dim)            p1xp2 patches -> (H/p1)(W/p2) tokens + cls
   RadarViT     (B, 256, 16) float      -> (B, dim)            16x4 patches -> 64 tokens + cls
   AudioEncoder (B, 4, 1056) float      -> (B, dim)            23 windows of 88 samples, hop 44 + cls
 `cln` arguments carry the per-sample (dgamma, dbeta) pairs of every conditioned norm, (B, L, 2).
@@ -147,6 +148,28 @@ def audio_windows(x: jax.Array, window: int, hop: int) -> jax.Array:
   idx = hop * jnp.arange(num)[:, None] + jnp.arange(window)[None, :]   # (num, window)
   w = x[:, :, idx]                                                      # (B, C, num, window)
   return w.transpose(0, 2, 3, 1).reshape(b, num, window * c)            # (B, num, window*C)
+
+
+def image_patches(x: jax.Array, patch: Sequence[int]) -> jax.Array:
+  """(B, H, W, C) image -> (B, (H/p1)(W/p2), p1*p2*C) patches in row-major patch order, flattened (p1 p2 c)."""
+  b, h, w, c = x.shape
+  p1, p2 = patch
+  if h % p1 or w % p2:
+    raise ValueError(f"image input {h}x{w} is not divisible by the patch {p1}x{p2}")
+  x = x.reshape(b, h // p1, p1, w // p2, p2, c).transpose(0, 1, 3, 2, 4, 5)
+  return x.reshape(b, (h // p1) * (w // p2), p1 * p2 * c)
+
+
+class ImageViT(nn.Module):
+  """All-transformer image backbone (the paper's transformer-backbone variant; the `cpu` size's camera and
+  depth backbone, chosen for speed): p1 x p2 patches -> tokens + cls -> the cls feature (B, dim). Its norms
+  are the transformer's, so CLN conditions them exactly as in the radar and audio backbones."""
+  spec: TransformerSpec
+  patch: Sequence[int] = (16, 16)
+
+  @nn.compact
+  def __call__(self, x, *, train: bool, **kw):
+    return TokenBackbone(self.spec, name="vit")(image_patches(x, self.patch), train=train, **kw)
 
 
 class RadarViT(nn.Module):

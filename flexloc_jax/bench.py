@@ -1,0 +1,395 @@
+"""Train- and inference-step benchmark: `bin/bench [--size=cpu|paper|all] [--out=FILE.json]` prints one JSON.
+
+Everything is measured in one run on this machine, and every ratio is measured side by side (interleaved):
+
+  matmul_peak_flops          dense f32 matmul under XLA (2048^3, best of 10): the peak MFU is taken against
+  S.train.V.samples_per_s    train step of variant V at size S with the default per-batch modality dropout
+                             (median over steps with varied dropout draws; dropped modalities are skipped)
+  S.train.V.full_step_s      the same compiled step on draws that keep all four modalities
+  S.train.V.mfu              XLA cost-analysis FLOPs of the compiled step / full_step_s / matmul_peak_flops
+                             (cost analysis counts a skipped branch as if it ran, so the full step is the one
+                             whose FLOPs it reports)
+  S.overhead.*_over_early    median step-time ratios, the variants stepped in turn on the same dropout draws
+  S.infer.batch1_ms          eval forward latency of one frame (condconv); batch64_samples_per_s its throughput
+  S.compile_s                first-call time of the condconv train step (trace + compile)
+  S.compiles_per_100_steps   backend compilations during 100 further steps with varied dropout draws and
+                             random missing sensors (must be 0 new ones: the one compile happened before)
+  S.profile                  time breakdown (fwd + bwd of each part alone at the step's shapes): backbone per
+                             modality, adapters + hypernetworks, fusion, head + loss, optimizer update
+  pipeline.batches_per_s     BatchIterator (cpu dataset, train split) against train_consumes_batches_per_s
+  peak_rss_mb                peak resident memory of this process (it ran all the train steps above)
+  peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours / torch 2.13 CPU,
+                             when torch is installed (`pip install -e '.[torch]'`)
+
+A benchmark prints figures; nothing here passes or fails. Medians resist the other jobs of a shared machine.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flexloc_jax import config as config_lib
+from flexloc_jax import models, sharding, train
+
+VARIANTS = {"early": "none", "condconv": "condconv", "cln": "cln", "late": "late"}
+BATCH = {"cpu": 32, "paper": 4}       # train batch per size (paper: a small batch on a CPU)
+STEPS = {"cpu": 20, "paper": 4}       # timed steps per variant (interleaved)
+
+
+def log(msg: str) -> None:
+  print(f"[bench] {msg}", file=sys.stderr, flush=True)
+
+
+def _block(x):
+  return jax.block_until_ready(x)
+
+
+def _flops(compiled) -> float:
+  cost = compiled.cost_analysis()
+  if isinstance(cost, (list, tuple)):
+    cost = cost[0]
+  return float(cost.get("flops", 0.0))
+
+
+def matmul_peak(n: int = 2048, reps: int = 10) -> float:
+  """Best FLOP/s of a jitted dense f32 (n x n) @ (n x n) matmul."""
+  a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+  f = jax.jit(lambda x, y: x @ y)
+  _block(f(a, a))
+  best = float("inf")
+  for _ in range(reps):
+    t0 = time.perf_counter()
+    _block(f(a, a))
+    best = min(best, time.perf_counter() - t0)
+  return 2.0 * n ** 3 / best
+
+
+def full_keep_keys(num_modalities: int, keep_prob: float, count: int, base: int = 10_000) -> list:
+  """`count` step rngs whose per-batch modality-dropout draw keeps every modality (found on the host with
+  the train step's own `draw_modality_keep`)."""
+  keys, i = [], base
+  draw = jax.jit(lambda k: train.draw_modality_keep(jax.random.split(k)[0], 1, num_modalities, keep_prob))
+  while len(keys) < count:
+    k = jax.random.fold_in(jax.random.key(0), i)
+    if bool(np.all(np.asarray(draw(k)))):
+      keys.append(k)
+    i += 1
+  return keys
+
+
+class _Variant:
+  """One variant's state, compiled step and batch, on the default mesh."""
+
+  def __init__(self, name: str, size: str, batch_size: int):
+    cfg = config_lib.get_config(VARIANTS[name], size)
+    cfg.train.batch_size = cfg.train.eval_batch_size = batch_size
+    self.name, self.cfg, self.batch_size = name, cfg, batch_size
+    self.mesh = sharding.make_mesh(cfg)
+    self.model = models.build_model(cfg)
+    variables = models.init_variables(self.model, jax.random.key(0), cfg)
+    self.tx = train.make_optimizer(cfg, variables["params"], self.model.spec)
+    state = train.TrainState(jnp.int32(0), variables["params"], variables.get("batch_stats", {}),
+                             self.tx.init(variables["params"]))
+    self.state_sh = sharding.state_shardings(state, self.mesh, cfg)
+    self.state = sharding.put_global(state, self.state_sh)
+    self.batch_sh = sharding.batch_sharding(self.mesh)
+    self.step_fn = train.jit_train_step(self.model, cfg, self.tx, self.state_sh, self.batch_sh)
+    self.host_batch = train.host_inputs(sharding._random_batch(cfg, batch_size))
+    self.batch = sharding.shard_batch(self.host_batch, self.batch_sh, batch_size)
+    t0 = time.perf_counter()
+    self.compiled = self.step_fn.lower(self.state, self.batch, jax.random.key(0)).compile()
+    self.compile_s = time.perf_counter() - t0
+    self.flops = _flops(self.compiled)
+    self.step(jax.random.key(1))  # warm-up
+
+  def step(self, key, batch=None) -> float:
+    t0 = time.perf_counter()
+    self.state, metrics = self.compiled(self.state, self.batch if batch is None else batch, key)
+    _block((self.state, metrics))
+    return time.perf_counter() - t0
+
+
+def _count_compiles() -> Callable[[], int]:
+  """Starts counting backend compilations; returns a function giving the count so far."""
+  count = [0]
+
+  def listener(event, duration, **kw):
+    if event == "/jax/core/compile/backend_compile_duration":
+      count[0] += 1
+
+  jax.monitoring.register_event_duration_secs_listener(listener)
+  return lambda: count[0]
+
+
+def compiles_over_steps(v: _Variant, steps: int = 100) -> dict:
+  """Backend compilations while calling the jitted (not pre-compiled) step `steps` times with varied dropout
+  draws and random missing sensors, after its first call."""
+  counter = _count_compiles()
+  rng = np.random.default_rng(0)
+  state, _ = v.step_fn(v.state, v.batch, jax.random.key(0))
+  _block(state)
+  before = counter()
+  t0 = time.perf_counter()
+  for i in range(steps):
+    hb = dict(v.host_batch)
+    hb["modality_mask"] = rng.random(hb["modality_mask"].shape) < 0.8
+    batch = sharding.shard_batch(hb, v.batch_sh, v.batch_size)
+    state, metrics = v.step_fn(state, batch, jax.random.fold_in(jax.random.key(7), i))
+  _block((state, metrics))
+  v.state = state
+  return {"compiles": counter() - before, "steps": steps, "seconds": time.perf_counter() - t0}
+
+
+def bench_train(size: str, peak: float, steps: int) -> dict:
+  """samples/s, full-step time, MFU of each variant, and the interleaved overhead ratios."""
+  b = BATCH[size]
+  variants = {}
+  for name in VARIANTS:
+    log(f"{size}: compiling the {name} train step (batch {b})")
+    variants[name] = _Variant(name, size, b)
+  keys = [jax.random.fold_in(jax.random.key(3), i) for i in range(steps)]
+  m = len(variants["early"].cfg.data.modalities)
+  full = full_keep_keys(m, variants["early"].cfg.train.modality_keep_prob, max(2, steps // 4))
+  times = {n: [] for n in variants}
+  full_times = {n: [] for n in variants}
+  log(f"{size}: {steps} interleaved steps per variant")
+  for k in keys:
+    for n, v in variants.items():
+      times[n].append(v.step(k))
+  for k in full:
+    for n, v in variants.items():
+      full_times[n].append(v.step(k))
+  out = {"batch_size": b, "devices": jax.device_count(), "train": {}, "overhead": {}}
+  for n, v in variants.items():
+    med, fmed = float(np.median(times[n])), float(np.median(full_times[n]))
+    out["train"][n] = {"samples_per_s": b / med, "median_step_s": med, "full_step_s": fmed,
+                       "flops_per_step": v.flops, "achieved_flops_per_s": v.flops / fmed,
+                       "mfu": v.flops / fmed / peak, "compile_s": v.compile_s}
+  for n in ("condconv", "cln"):
+    ratios = np.array(times[n]) / np.array(times["early"])
+    out["overhead"][f"{n}_over_early"] = float(np.median(times[n]) / np.median(times["early"]))
+    out["overhead"][f"{n}_over_early_full"] = float(np.median(full_times[n]) / np.median(full_times["early"]))
+    out["overhead"][f"{n}_over_early_per_step_median"] = float(np.median(ratios))
+  out["compile_s"] = variants["condconv"].compile_s
+  log(f"{size}: compilations over 100 condconv steps")
+  out["compiles_over_steps"] = compiles_over_steps(variants["condconv"], 100 if size == "cpu" else 10)
+  out["compiles_per_100_steps"] = out["compiles_over_steps"]["compiles"] * 100 / out["compiles_over_steps"]["steps"]
+  out["_variants"] = variants
+  return out
+
+
+def bench_infer(v: _Variant, reps: int) -> dict:
+  """Eval-forward latency at batch 1 and throughput at batch 64 of the variant's model."""
+  out = {}
+  eval_fn = train.make_eval_step(v.model)
+  variables = sharding.to_host(v.state.model_variables())
+  for rows in (1, 64):
+    batch = {k: jnp.asarray(a) for k, a in train.host_inputs(sharding._random_batch(v.cfg, rows)).items()}
+    f = jax.jit(eval_fn).lower(variables, batch).compile()
+    _block(f(variables, batch))
+    ts = []
+    for _ in range(reps if rows == 64 else 4 * reps):
+      t0 = time.perf_counter()
+      _block(f(variables, batch))
+      ts.append(time.perf_counter() - t0)
+    med = float(np.median(ts))
+    if rows == 1:
+      out["batch1_ms"] = 1000 * med
+    else:
+      out["batch64_samples_per_s"] = 64 / med
+  return out
+
+
+def _time(f, *args, reps: int) -> float:
+  _block(f(*args))
+  ts = []
+  for _ in range(reps):
+    t0 = time.perf_counter()
+    _block(f(*args))
+    ts.append(time.perf_counter() - t0)
+  return float(np.median(ts))
+
+
+def profile(v: _Variant, reps: int) -> dict:
+  """Seconds of fwd + bwd of each part of the variant's model alone, at the train step's shapes (every
+  modality present, train mode): per-modality backbone, adapter (+ hypernetwork or CLN pose network),
+  fusion transformer, head + loss; and the optimizer update. `full_step_s` is the whole step for reference."""
+  from flexloc_jax.nn.heads import Adapter, GaussianHead
+  from flexloc_jax.nn.conditional import CondConvHyperNet, cond_conv1d
+  from flexloc_jax.nn.transformer import TransformerEncoder
+  import flax.linen as nn
+  spec, cfg = v.model.spec, v.cfg
+  b, n = v.batch_size, cfg.data.num_nodes
+  rows = b * n
+  batch = {k: jnp.asarray(a) for k, a in v.host_batch.items()}
+  params = sharding.to_host(v.state.params)
+  stats = sharding.to_host(v.state.batch_stats)
+  out = {}
+  grad = lambda loss: jax.jit(jax.grad(loss))
+  for mi, modality in enumerate(spec.modalities):
+    x = batch[modality].reshape((rows,) + batch[modality].shape[2:])
+    avail = jnp.ones((rows,), bool)
+
+    class Part(nn.Module):
+      @nn.compact
+      def __call__(self, x, avail):
+        return models.encode_features(spec, modality, x, avail, train=True)
+
+    bb = f"{modality}_backbone"
+    variables = {"params": {bb: params[bb]}}
+    if stats and bb in stats:
+      variables["batch_stats"] = {bb: stats[bb]}
+
+    def loss(p, x=x, avail=avail, variables=variables):
+      y, _ = Part().apply({**variables, "params": p}, x, avail, rngs={"dropout": jax.random.key(0)},
+                          mutable=["batch_stats"])
+      return jnp.sum(y ** 2)
+    out[f"backbone_{modality}"] = _time(grad(loss), variables["params"], reps=reps)
+  # Adapters (+ hypernetworks under CondConv), all modalities.
+  feat_dim = {m: (spec.resnet_width * 8 if not spec.token_backbone(m) else spec.vit.dim) for m in spec.modalities}
+  pose = batch["pose7"].reshape(rows, 7)
+
+  class Adapters(nn.Module):
+    @nn.compact
+    def __call__(self, feats, pose):
+      outs = []
+      for m in spec.modalities:
+        tok = Adapter(spec.adapter_hidden, spec.token_dim, name=f"{m}_adapter")(feats[m])
+        if spec.condconv:
+          k, bias = CondConvHyperNet(spec.num_kernels, spec.kernel_size, spec.hyper_hidden, name=f"hyper_{m}")(pose)
+          tok = cond_conv1d(tok, k, bias)
+        outs.append(tok)
+      return outs
+
+  feats = {m: jnp.ones((rows, feat_dim[m]), jnp.float32) for m in spec.modalities}
+  ap = Adapters().init(jax.random.key(0), feats, pose)
+  out["adapters_and_hypernets"] = _time(grad(lambda p: sum(jnp.sum(t ** 2) for t in Adapters().apply(p, feats, pose))),
+                                        ap, reps=reps)
+  f = spec.fusion
+  t = sum(spec.slot_tokens(m) for m in spec.modalities) * n
+  tokens = jnp.ones((b, t, spec.token_dim), jnp.float32)
+  key_mask = jnp.ones((b, t), bool)
+  enc = TransformerEncoder(f.depth, f.heads, f.dim_head, f.mlp_dim, f.dropout, affine_norm=True)
+  ep = enc.init(jax.random.key(0), tokens, train=False, key_mask=key_mask)
+  out["fusion"] = _time(grad(lambda p: jnp.sum(enc.apply(p, tokens, train=True, key_mask=key_mask,
+                                                         rngs={"dropout": jax.random.key(0)}) ** 2)), ep, reps=reps)
+  head = GaussianHead(spec.head_hidden, spec.mean_scale_cm)
+  pooled = jnp.ones((b, spec.token_dim), jnp.float32)
+  hp = head.init(jax.random.key(0), pooled)
+
+  def head_loss(p):
+    mean, cov = head.apply(p, pooled)
+    return models.gaussian_loss(mean, cov, batch["target"], batch["valid"], cfg.train.mse_weight)[0]
+  out["head_and_loss"] = _time(grad(head_loss), hp, reps=reps)
+  import optax
+  opt_state = v.tx.init(params)
+  grads = jax.tree.map(jnp.ones_like, params)
+
+  @jax.jit
+  def update(g, s, p):
+    u, s = v.tx.update(g, s, p)
+    return optax.apply_updates(p, u), s
+  out["optimizer_update"] = _time(update, grads, opt_state, params, reps=reps)
+  out["sum_of_parts"] = float(sum(out.values()))
+  return out
+
+
+def bench_pipeline(consumes_batches_per_s: float, batches: int = 30) -> dict:
+  """Batches/s of the training BatchIterator over the cpu dataset (built or simulated if missing)."""
+  cfg = config_lib.get_config("condconv", "cpu")
+  root = train.resolve_data_root(cfg)
+  split = train.open_splits(cfg, root, ("train",))["train"]
+  from flexloc_jax.data import pipeline
+  it = pipeline.BatchIterator(split, cfg.train.batch_size, shuffle=True, seed=0)
+  next(it)
+  t0 = time.perf_counter()
+  for _ in range(batches):
+    next(it)
+  rate = batches / (time.perf_counter() - t0)
+  return {"batches_per_s": rate, "train_consumes_batches_per_s": consumes_batches_per_s,
+          "batch_size": cfg.train.batch_size, "headroom": rate / consumes_batches_per_s}
+
+
+def bench_peer(reps: int = 5) -> dict:
+  """Paper-size ResNet-18 forward + backward at batch 4 (3x270x480, train-mode BatchNorm, loss = sum of
+  squared features): ours under XLA against torch's CPU path, interleaved, median step-time ratio."""
+  try:
+    import torch
+  except ImportError:
+    return {"skipped": "torch not installed (pip install -e '.[torch]')"}
+  from flexloc_jax.nn.backbones import ResNet18
+  from flexloc_jax.torch_resnet import TorchResNet18
+  x = np.random.default_rng(0).random((4, 270, 480, 3), np.float32)
+  module = ResNet18(64)
+  variables = module.init(jax.random.key(0), jnp.asarray(x[:1]), train=False)
+
+  def loss(p, x):
+    y, _ = module.apply({**variables, "params": p}, x, train=True, mutable=["batch_stats"])
+    return jnp.sum(y ** 2)
+  ours = jax.jit(jax.grad(loss))
+  xj = jnp.asarray(x)
+  _block(ours(variables["params"], xj))
+  tm = TorchResNet18()
+  tm.train()
+  xt = torch.from_numpy(x.transpose(0, 3, 1, 2).copy())
+
+  def torch_step():
+    tm.zero_grad(set_to_none=True)
+    (tm.features(xt) ** 2).sum().backward()
+  torch_step()
+  t_ours, t_torch = [], []
+  for _ in range(reps):
+    t0 = time.perf_counter()
+    _block(ours(variables["params"], xj))
+    t_ours.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    torch_step()
+    t_torch.append(time.perf_counter() - t0)
+  o, t = float(np.median(t_ours)), float(np.median(t_torch))
+  return {"resnet18_ours_over_torch": o / t, "ours_s": o, "torch_s": t, "torch_version": torch.__version__,
+          "torch_threads": torch.get_num_threads(), "batch": 4, "input": [3, 270, 480]}
+
+
+def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pipeline_check: bool = True,
+        profile_parts: bool = True) -> dict:
+  steps = {**STEPS, **(steps or {})}
+  t_start = time.perf_counter()
+  out = {"machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                     "jax": jax.__version__, "backend": jax.default_backend(), "devices": jax.device_count(),
+                     "xla_flags": os.environ.get("XLA_FLAGS", "")}}
+  log("matmul peak")
+  out["matmul_peak_flops"] = peak = matmul_peak()
+  for size in sizes:
+    res = bench_train(size, peak, steps[size])
+    variants = res.pop("_variants")
+    log(f"{size}: inference")
+    res["infer"] = bench_infer(variants["condconv"], reps=5 if size == "cpu" else 2)
+    if profile_parts:
+      log(f"{size}: profile breakdown (condconv)")
+      res["profile"] = {"condconv": profile(variants["condconv"], reps=5 if size == "cpu" else 2),
+                        "condconv_full_step_s": res["train"]["condconv"]["full_step_s"]}
+    out[size] = res
+    del variants
+  if pipeline_check and "cpu" in sizes:
+    log("input pipeline")
+    consumes = out["cpu"]["train"]["condconv"]["samples_per_s"] / BATCH["cpu"]
+    out["pipeline"] = bench_pipeline(consumes)
+  if peer:
+    log("peer: ResNet-18 against torch")
+    out["peer"] = bench_peer()
+  out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+  out["wall_s"] = time.perf_counter() - t_start
+  return out
+
+
+def to_json(result: dict) -> str:
+  return json.dumps(result, indent=1, sort_keys=True)
