@@ -53,7 +53,9 @@ def train_cmd(workdir: str, root: str, **train_overrides) -> list:
 
 
 def env() -> dict:
-  return dict(os.environ, PYTHONPATH=ROOT)
+  """The subprocesses' environment: one XLA host device, as in this (the reference's) process, so that
+  bin/train and in-process runs execute the same program (bin/train would otherwise use one per core)."""
+  return dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS="--xla_force_host_platform_device_count=1")
 
 
 class Train:
