@@ -60,10 +60,12 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.conditioning = conditioning      # none | condconv | cln | condconv+cln | pose_token | cross_attention | late
   paper = size == "paper"
   # Camera and depth backbones (two separate copies): the reference's ResNet-18, or an all-transformer
-  # ViT over image patches (the paper also evaluates transformer backbones). `cpu` uses the ViT: on a CPU
-  # XLA's convolutions at 16 channels run at a fraction of the matmul rate (bin/bench, README Performance).
-  m.image_backbone = "vit" if size == "cpu" else "resnet18"  # resnet18 | vit
+  # ViT over image patches (the paper also evaluates transformer backbones).
+  m.image_backbone = "resnet18"      # resnet18 | vit (ImageViT: ~4x faster at cpu size, but it did not start
+                                     # learning within 650 steps where the ResNet starts at ~400; README Performance)
   m.image_patch = (16, 16)           # ImageViT patch (H, W): cpu camera 64x112 -> 28 tokens, depth 48x64 -> 12.
+  m.image_vit_embed_norm = True      # ImageViT: LayerNorm on each embedded patch token.
+  m.image_vit_out_norm = True        # ImageViT: BatchNorm on the output feature (see nn/backbones.py ImageViT).
   m.resnet_width = {"tiny": 8, "cpu": 16, "paper": 64}[size]  # Stem width; stages are 1x, 2x, 4x, 8x.
   m.resnet_frozen_stages = 2 if paper else 0  # Frozen: stem + layer1..layerK (reference freezes K=2).
   m.resnet_features = 8 * m.resnet_width      # Output feature width (512 at paper size).
@@ -96,10 +98,14 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   # Head.
   m.head_hidden = m.token_dim        # Gaussian head hidden width (two distinct layers).
   m.mean_scale_cm = 200.0            # Mean = (sigmoid - 0.5) * 2 * scale: predictions span +-200 cm.
+  # Starting std of the predicted Gaussians (heads.GaussianHead): 0 = the reference's init (std ~0.7 cm, and
+  # hundreds of steps of covariance growth before any model uses its inputs: too many for a cpu budget).
+  m.cov_init_std_cm = 0.0 if paper else 50.0
   m.imagenet_weights = ""            # torchvision ResNet-18 state dict (.safetensors or .pth) for camera/depth.
   m.skip_dropped = True              # Skip a modality's encoder (lax.cond) when no sample of the batch has it.
   # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.
-  m.late_mean_scale_cm = (400.0, 150.0, 400.0)  # Local-frame (x, y, z) mean range in cm.
+  m.late_mean_scale_cm = (400.0, 250.0, 600.0)  # Local-frame (x, y, z) mean range in cm: nodes 2-3 m out, pitched
+                                                # down, see the car up to ~6 m ahead and ~2.5 m below.
 
   # ---------------------------------------------------------------- train
   t = c.train = ml_collections.ConfigDict()

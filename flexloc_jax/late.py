@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from flexloc_jax import models
-from flexloc_jax.nn.heads import Adapter
+from flexloc_jax.nn.heads import Adapter, cov_logit_offset
 from flexloc_jax.nn.layers import Linear, gelu
 
 CAR_HEIGHT_CM = 6.0          # Car (mocap) height above the floor; the batch has only its (x, z).
@@ -62,11 +62,13 @@ class LocalGaussianHead(nn.Module):
   """Adapter token (R, D) -> local 3-D Gaussian: mean (R, 3) cm within +-mean_scale, covariance (R, 3, 3)."""
   hidden: int
   mean_scale: Sequence[float]
+  cov_init_std_cm: float = 0.0  # as heads.GaussianHead: the starting standard deviations (0: no offset)
 
   @nn.compact
   def __call__(self, x):
     h = gelu(Linear(self.hidden, xavier=True, name="hidden")(x))
-    return local_gaussian_from_logits(Linear(3, name="mean")(h), Linear(6, name="cov")(h), tuple(self.mean_scale))
+    cov_logits = Linear(6, name="cov")(h) + cov_logit_offset(self.cov_init_std_cm, 3, 3)
+    return local_gaussian_from_logits(Linear(3, name="mean")(h), cov_logits, tuple(self.mean_scale))
 
 
 class LateFusion(nn.Module):
@@ -96,7 +98,8 @@ class LateFusion(nn.Module):
         # The same backbone modules and names as the early model (masked inputs zeroed before any layer).
         feat = models.encode_features(mdl.spec, modality, x, avail, train=train)
         tok = Adapter(s.adapter_hidden, s.token_dim, name=f"{modality}_adapter")(feat)  # (B*N, D)
-        return LocalGaussianHead(s.head_hidden, tuple(mdl.mean_scale_cm), name=f"{modality}_head")(tok)
+        return LocalGaussianHead(s.head_hidden, tuple(mdl.mean_scale_cm), s.cov_init_std_cm,
+                                 name=f"{modality}_head")(tok)
 
       shapes = (jax.ShapeDtypeStruct((b * n, 3), jnp.float32), jax.ShapeDtypeStruct((b * n, 3, 3), jnp.float32))
       mean, cov = models.skip_if_absent(self, s, jnp.any(avail), observe, shapes, x, avail)

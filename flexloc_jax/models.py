@@ -47,6 +47,8 @@ class ModelSpec:
   modalities: Sequence[str] = ("camera", "depth", "audio", "radar")
   image_backbone: str = "resnet18"   # camera/depth backbone: 'resnet18' or 'vit' (ImageViT)
   image_patch: Sequence[int] = (16, 16)
+  image_vit_embed_norm: bool = True
+  image_vit_out_norm: bool = True
   camera_hw: Sequence[int] = (270, 480)
   depth_hw: Sequence[int] = (120, 160)
   radar_hw: Sequence[int] = (256, 16)
@@ -66,6 +68,7 @@ class ModelSpec:
   pose_expand_hidden: int = 16
   head_hidden: int = 256
   mean_scale_cm: float = 200.0
+  cov_init_std_cm: float = 0.0
   skip_dropped: bool = True  # Skip (lax.cond) a modality's encoder when no sample of the batch has it.
 
   @property
@@ -117,14 +120,16 @@ class ModelSpec:
     fusion = TransformerSpec(m.token_dim, m.fusion_depth, m.fusion_heads, m.fusion_dim_head, m.fusion_mlp,
                              m.dropout, 0.0, pos_len=0)
     return cls(conditioning=m.conditioning, modalities=tuple(config.data.modalities),
-               image_backbone=m.image_backbone, image_patch=tuple(m.image_patch), camera_hw=tuple(d.camera_hw),
+               image_backbone=m.image_backbone, image_patch=tuple(m.image_patch),
+               image_vit_embed_norm=bool(m.image_vit_embed_norm), image_vit_out_norm=bool(m.image_vit_out_norm),
+               camera_hw=tuple(d.camera_hw),
                depth_hw=tuple(d.depth_hw), radar_hw=tuple(d.radar_hw), skip_dropped=bool(m.skip_dropped),
                resnet_width=m.resnet_width, resnet_frozen_stages=m.resnet_frozen_stages, vit=vit,
                audio_pos_len=m.audio_pos_len, radar_patch=tuple(m.radar_patch), audio_window=m.audio_window,
                audio_hop=m.audio_hop, adapter_hidden=m.adapter_hidden, token_dim=m.token_dim, fusion=fusion,
                num_kernels=m.num_kernels, kernel_size=m.kernel_size, hyper_hidden=tuple(m.hyper_hidden),
                pose_expand_hidden=m.pose_expand_hidden, head_hidden=m.head_hidden,
-               mean_scale_cm=m.mean_scale_cm)
+               mean_scale_cm=m.mean_scale_cm, cov_init_std_cm=float(m.cov_init_std_cm))
 
 
 def prepare_input(modality: str, x: jax.Array) -> jax.Array:
@@ -149,7 +154,7 @@ def make_backbone(spec: ModelSpec, modality: str) -> nn.Module:
     if spec.image_backbone == "vit":
       hw = spec.camera_hw if modality == "camera" else spec.depth_hw
       return ImageViT(dataclasses.replace(spec.vit, pos_len=_tokens(hw, spec.image_patch) + 1), spec.image_patch,
-                      name=name)
+                      embed_norm=spec.image_vit_embed_norm, out_norm=spec.image_vit_out_norm, name=name)
     return ResNet18(spec.resnet_width, name=name)
   if modality == "radar":
     # pos_len = patches + 1: 65 at the reference's 256x16 map and 16x4 patches.
@@ -165,7 +170,7 @@ def encode_features(spec: ModelSpec, modality: str, x, avail, *, train: bool, **
   Call inside a compact method: the backbone is created in the calling module."""
   x = jnp.where(avail.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros((), x.dtype))
   x = prepare_input(modality, x)
-  if modality in IMAGE_MODALITIES and spec.image_backbone == "resnet18":
+  if modality in IMAGE_MODALITIES:
     kw["sample_weight"] = avail
   return make_backbone(spec, modality)(x, train=train, **kw)
 
@@ -248,7 +253,7 @@ class FlexLoc(nn.Module):
                                name="fusion")(tokens, train=train, key_mask=token_mask)
     w = token_mask.astype(fused.dtype)[..., None]
     pooled = jnp.sum(fused * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)  # masked mean (B, D)
-    return GaussianHead(s.head_hidden, s.mean_scale_cm, name="head")(pooled)
+    return GaussianHead(s.head_hidden, s.mean_scale_cm, s.cov_init_std_cm, name="head")(pooled)
 
 
 def build_model(config) -> FlexLoc:

@@ -102,19 +102,19 @@ PLAN = (
     PlanRow("early", "early", "main"),
     PlanRow("condconv", "condconv", "main"),
     PlanRow("cln", "cln", "main"),
-    PlanRow("both", "both", "main"),
     PlanRow("late", "late", "main"),
+    PlanRow("both", "both", "main"),
     PlanRow("pose_token", "pose_token", "main"),
     PlanRow("cross_attention", "cross_attention", "main"),
     # Modality dropout: condconv (keep prob 0.5 in "condconv") against keep prob 1.0 (no dropout).
-    PlanRow("condconv-nodropout", "condconv", "dropout", (("train.modality_keep_prob", 1.0),)),
+    PlanRow("condconv-nodropout", "condconv", "dropout", (("train.modality_keep_prob", 1.0),), seeds="one"),
     # Backbone pretraining: condconv and cln (pretrained in "condconv", "cln") from scratch.
-    PlanRow("condconv-nopretrain", "condconv", "pretrain", (("pretrain.enabled", False),)),
-    PlanRow("cln-nopretrain", "cln", "pretrain", (("pretrain.enabled", False),)),
+    PlanRow("condconv-nopretrain", "condconv", "pretrain", (("pretrain.enabled", False),), seeds="one"),
+    PlanRow("cln-nopretrain", "cln", "pretrain", (("pretrain.enabled", False),), seeds="one"),
     # Motivation: early fusion on the first 80% of train view 0's frames (pretraining too), tested on the held-out
     # 20% of that view and on the unseen test views; no model selection on the (unseen) validation views.
     PlanRow("early-1view", "early", "motivation", (("data.train_views", (0,)), ("data.train_fraction", 0.8)),
-            splits=("test", "heldout"), select_last=True),
+            seeds="one", splits=("test", "heldout"), select_last=True),
 )
 MOTIVATION_TRAIN_FRACTION = 0.8
 
@@ -122,7 +122,7 @@ MOTIVATION_TRAIN_FRACTION = 0.8
 # defaults, pending the lead's tuning to the 90-minute budget (issue 6); quick must fit 15 minutes on 2 cores.
 STEPS = {
     "tiny": {"full": (20, 4), "quick": (4, 2)},
-    "cpu": {"full": (3000, 300), "quick": (200, 20)},
+    "cpu": {"full": (1000, 200), "quick": (200, 20)},
     "paper": {"full": (100_000, 3000), "quick": (2000, 100)},
 }
 FULL_SEEDS = 3
@@ -194,7 +194,9 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
     for seed in (range(seeds) if row.seeds == "all" else (0,)):
       runs.append(Run(row, seed, os.path.join(out, "runs", f"{row.name}-seed{seed}"), size, steps, pretrain_steps,
                       data_root))
-  return runs
+  # Seed-major: every experiment's first seed runs before any second seed, so an interrupted reproduction
+  # already has one seed of everything (its report says which runs are missing).
+  return sorted(runs, key=lambda r: r.seed)
 
 
 # ------------------------------------------------------------------------------------------ 2-3. runs
@@ -206,8 +208,9 @@ def child_env(out: str, jobs: int) -> dict:
   env.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(out, ".xla-cache"))  # the test suite sets its own
   env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
   env.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
-  if jobs > 1:
-    env["XLA_FLAGS"] = " ".join(x for x in (env.get("XLA_FLAGS", ""), SERIAL_XLA_FLAGS) if x)
+  if jobs > 1:  # one core per child: serial XLA and one host device (bin/train would otherwise take one per core)
+    env["XLA_FLAGS"] = " ".join(x for x in (env.get("XLA_FLAGS", ""), SERIAL_XLA_FLAGS,
+                                            "--xla_force_host_platform_device_count=1") if x)
   env["PYTHONPATH"] = os.pathsep.join(x for x in (ROOT, env.get("PYTHONPATH", "")) if x)
   return env
 

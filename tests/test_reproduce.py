@@ -63,7 +63,8 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   names = {r.row.name for r in full}
   assert {"early", "condconv", "cln", "both", "late", "pose_token", "cross_attention", "condconv-nodropout",
           "condconv-nopretrain", "cln-nopretrain", "early-1view"} == names
-  assert len(full) == 3 * len(reproduce.PLAN)
+  per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN}
+  assert len(full) == sum(per_row.values()) and per_row["condconv"] == 3 and per_row["early-1view"] == 1
   assert all(r.steps == reproduce.STEPS["cpu"]["full"][0] for r in full)
   quick = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, steps=7, variants=["early-1view", "condconv-nodropout"])
   assert [r.name for r in quick] == ["condconv-nodropout-seed0", "early-1view-seed0"]
@@ -78,7 +79,8 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   with pytest.raises(ValueError, match="unknown nope"):
     reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["nope"])
   env = reproduce.child_env(str(tmp_path), jobs=2)
-  assert env["XLA_FLAGS"].endswith(reproduce.SERIAL_XLA_FLAGS)
+  assert reproduce.SERIAL_XLA_FLAGS in env["XLA_FLAGS"]
+  assert "--xla_force_host_platform_device_count=1" in env["XLA_FLAGS"]  # bin/train: no extra host devices
   assert "JAX_COMPILATION_CACHE_DIR" in env  # the test session's cache (conftest), else OUT/.xla-cache
 
 

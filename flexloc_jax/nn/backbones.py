@@ -106,6 +106,8 @@ class TokenBackbone(nn.Module):
   baseline); `pose_context` (B, Tc, dim) is attended to in every block (the `cross_attention` baseline).
   """
   spec: TransformerSpec
+  input_norm: bool = True  # Normalise each raw token before the embedding (the reference's radar and audio).
+  embed_norm: bool = True  # Normalise each embedded token (the reference's radar and audio).
 
   @nn.compact
   def __call__(self, tokens, *, train: bool, cln=None, pose_token=None, pose_context=None):
@@ -113,7 +115,9 @@ class TokenBackbone(nn.Module):
     b, n, _ = tokens.shape
     if n + 1 > s.pos_len:
       raise ValueError(f"{self.name}: {n} tokens need a positional table of {n + 1} rows, have {s.pos_len}")
-    x = layer_norm(Linear(s.dim, name="embed")(layer_norm(tokens)))  # (B, T, dim)
+    x = layer_norm(tokens) if self.input_norm else tokens
+    x = Linear(s.dim, name="embed")(x)                                # (B, T, dim)
+    x = layer_norm(x) if self.embed_norm else x
     cls = self.param("cls", nn.initializers.normal(1.0), (1, 1, s.dim))
     pos = self.param("pos", nn.initializers.normal(1.0), (1, s.pos_len, s.dim))
     x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, s.dim)), x], axis=1) + pos[:, : n + 1]
@@ -161,15 +165,27 @@ def image_patches(x: jax.Array, patch: Sequence[int]) -> jax.Array:
 
 
 class ImageViT(nn.Module):
-  """All-transformer image backbone (the paper's transformer-backbone variant; the `cpu` size's camera and
-  depth backbone, chosen for speed): p1 x p2 patches -> tokens + cls -> the cls feature (B, dim). Its norms
-  are the transformer's, so CLN conditions them exactly as in the radar and audio backbones."""
+  """All-transformer image backbone (the `cpu` size's camera and depth backbone, chosen for speed; the paper
+  also evaluates transformer backbones): p1 x p2 patches -> tokens + cls -> the cls feature (B, dim), then a
+  BatchNorm over the batch (`sample_weight` keeps masked rows out of its statistics, as in the ResNet).
+
+  Its norms are the transformer's, so CLN conditions them exactly as in the radar and audio backbones. Unlike
+  those (the reference's design), the raw patches are not normalised per token (`embed_norm` picks whether
+  the embedded ones are): per-patch normalisation stretches every flat floor patch's noise to unit variance.
+  The output BatchNorm plays the ResNet's BatchNorm role of scaling the between-sample differences (one
+  car-sized patch of a fixed camera's image) to unit size; without it the cls feature barely depends on the
+  input at initialisation and the model learned nothing in 600 steps (measured, README Performance).
+  """
   spec: TransformerSpec
   patch: Sequence[int] = (16, 16)
+  embed_norm: bool = True
+  out_norm: bool = True
 
   @nn.compact
-  def __call__(self, x, *, train: bool, **kw):
-    return TokenBackbone(self.spec, name="vit")(image_patches(x, self.patch), train=train, **kw)
+  def __call__(self, x, *, train: bool, sample_weight=None, **kw):
+    y = TokenBackbone(self.spec, input_norm=False, embed_norm=self.embed_norm, name="vit")(
+        image_patches(x, self.patch), train=train, **kw)
+    return BatchNorm(name="out_bn")(y, train, sample_weight) if self.out_norm else y
 
 
 class RadarViT(nn.Module):

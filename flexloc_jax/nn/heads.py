@@ -41,16 +41,35 @@ def gaussian_from_logits(mean_logits, cov_logits, mean_scale):
   return mean, cov
 
 
+def inverse_softplus(y: float) -> float:
+  """x with softplus(x) = y (y > 0)."""
+  return float(y + math.log(-math.expm1(-y)))
+
+
+def cov_logit_offset(std_cm: float, num_diag: int, num_off: int) -> jax.Array:
+  """Constant added to the covariance logits so that at initialisation (logits ~ 0) each diagonal entry of
+  the Cholesky factor is ~`std_cm`; 0 (no offset, the reference) when `std_cm` is 0."""
+  o = inverse_softplus(std_cm) if std_cm > 0 else 0.0
+  return jnp.array([o] * num_diag + [0.0] * num_off, jnp.float32)
+
+
 class GaussianHead(nn.Module):
-  """Fused feature (B, D) -> 2-D Gaussian: mean (B, 2) in cm within +-mean_scale, covariance (B, 2, 2)."""
+  """Fused feature (B, D) -> 2-D Gaussian: mean (B, 2) in cm within +-mean_scale, covariance (B, 2, 2).
+
+  `cov_init_std_cm` > 0 starts the predicted standard deviations near that value instead of ~0.7 cm: with
+  the reference's start the NLL first spends hundreds of Adam steps growing the covariance (its logits move
+  ~lr per step and must reach ~100 for cm-scale errors), during which no model learns from its inputs.
+  """
   hidden: int = 256
   mean_scale: float = 200.0
+  cov_init_std_cm: float = 0.0
 
   @nn.compact
   def __call__(self, x):
     h = gelu(Linear(self.hidden, xavier=True, name="hidden_0")(x))
     h = gelu(Linear(self.hidden, xavier=True, name="hidden_1")(h))
-    return gaussian_from_logits(Linear(2, name="mean")(h), Linear(3, name="cov")(h), self.mean_scale)
+    cov_logits = Linear(3, name="cov")(h) + cov_logit_offset(self.cov_init_std_cm, 2, 1)
+    return gaussian_from_logits(Linear(2, name="mean")(h), cov_logits, self.mean_scale)
 
 
 def gaussian_nll(mean, cov, target):
