@@ -12,8 +12,8 @@ Everything is measured in one run on this machine, and every ratio is measured s
   S.overhead.*_over_early    median step-time ratios, the variants stepped in turn on the same dropout draws
   S.infer.batch1_ms          eval forward latency of one frame (condconv); batch64_samples_per_s its throughput
   S.compile_s                first-call time of the condconv train step (trace + compile)
-  S.compiles_per_100_steps   backend compilations during 100 further steps with varied dropout draws and
-                             random missing sensors (must be 0 new ones: the one compile happened before)
+  S.compiles_per_100_steps   programs in the jitted step's cache after 100 steps (cpu; 10 at paper size) with
+                             varied dropout draws and random missing sensors: 1 = compiled once
   S.profile                  time breakdown (fwd + bwd of each part alone at the step's shapes): backbone per
                              modality, adapters + hypernetworks, fusion, head + loss, optimizer update
   pipeline.batches_per_s     BatchIterator (cpu dataset, train split) against train_consumes_batches_per_s
@@ -41,8 +41,9 @@ from flexloc_jax import config as config_lib
 from flexloc_jax import models, sharding, train
 
 VARIANTS = {"early": "none", "condconv": "condconv", "cln": "cln", "late": "late"}
-BATCH = {"cpu": 32, "paper": 4}       # train batch per size (paper: a small batch on a CPU)
-STEPS = {"cpu": 20, "paper": 4}       # timed steps per variant (interleaved)
+BATCH = {"tiny": 4, "cpu": 32, "paper": 4}  # train batch per size (paper: a small batch on a CPU)
+STEPS = {"tiny": 2, "cpu": 20, "paper": 4}  # timed steps per variant (interleaved)
+COMPILE_CHECK_STEPS = {"tiny": 5, "cpu": 100, "paper": 10}  # steps over which compilations are counted
 
 
 def log(msg: str) -> None:
@@ -131,13 +132,12 @@ def _count_compiles() -> Callable[[], int]:
 
 
 def compiles_over_steps(v: _Variant, steps: int = 100) -> dict:
-  """Backend compilations while calling the jitted (not pre-compiled) step `steps` times with varied dropout
-  draws and random missing sensors, after its first call."""
+  """Compilations of the jitted step (not the pre-compiled one) over `steps` calls with varied dropout draws
+  and random missing sensors: `jit_cache_entries` is the number of programs its jit cache holds afterwards
+  (1 = compiled once, whatever the persistent cache did); `backend_compiles` the XLA compilations seen."""
   counter = _count_compiles()
   rng = np.random.default_rng(0)
-  state, _ = v.step_fn(v.state, v.batch, jax.random.key(0))
-  _block(state)
-  before = counter()
+  state = v.state
   t0 = time.perf_counter()
   for i in range(steps):
     hb = dict(v.host_batch)
@@ -146,14 +146,15 @@ def compiles_over_steps(v: _Variant, steps: int = 100) -> dict:
     state, metrics = v.step_fn(state, batch, jax.random.fold_in(jax.random.key(7), i))
   _block((state, metrics))
   v.state = state
-  return {"compiles": counter() - before, "steps": steps, "seconds": time.perf_counter() - t0}
+  return {"jit_cache_entries": int(v.step_fn._cache_size()), "backend_compiles": counter(), "steps": steps,
+          "seconds": time.perf_counter() - t0}
 
 
-def bench_train(size: str, peak: float, steps: int) -> dict:
+def bench_train(size: str, peak: float, steps: int, names=tuple(VARIANTS)) -> dict:
   """samples/s, full-step time, MFU of each variant, and the interleaved overhead ratios."""
   b = BATCH[size]
   variants = {}
-  for name in VARIANTS:
+  for name in names:
     log(f"{size}: compiling the {name} train step (batch {b})")
     variants[name] = _Variant(name, size, b)
   keys = [jax.random.fold_in(jax.random.key(3), i) for i in range(steps)]
@@ -174,15 +175,15 @@ def bench_train(size: str, peak: float, steps: int) -> dict:
     out["train"][n] = {"samples_per_s": b / med, "median_step_s": med, "full_step_s": fmed,
                        "flops_per_step": v.flops, "achieved_flops_per_s": v.flops / fmed,
                        "mfu": v.flops / fmed / peak, "compile_s": v.compile_s}
-  for n in ("condconv", "cln"):
+  for n in [v for v in ("condconv", "cln") if v in variants and "early" in variants]:
     ratios = np.array(times[n]) / np.array(times["early"])
     out["overhead"][f"{n}_over_early"] = float(np.median(times[n]) / np.median(times["early"]))
     out["overhead"][f"{n}_over_early_full"] = float(np.median(full_times[n]) / np.median(full_times["early"]))
     out["overhead"][f"{n}_over_early_per_step_median"] = float(np.median(ratios))
   out["compile_s"] = variants["condconv"].compile_s
-  log(f"{size}: compilations over 100 condconv steps")
-  out["compiles_over_steps"] = compiles_over_steps(variants["condconv"], 100 if size == "cpu" else 10)
-  out["compiles_per_100_steps"] = out["compiles_over_steps"]["compiles"] * 100 / out["compiles_over_steps"]["steps"]
+  log(f"{size}: compilations over {COMPILE_CHECK_STEPS[size]} condconv steps")
+  out["compiles_over_steps"] = compiles_over_steps(variants["condconv"], COMPILE_CHECK_STEPS[size])
+  out["compiles_per_100_steps"] = out["compiles_over_steps"]["jit_cache_entries"]
   out["_variants"] = variants
   return out
 
@@ -360,7 +361,7 @@ def bench_peer(reps: int = 5) -> dict:
 
 
 def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pipeline_check: bool = True,
-        profile_parts: bool = True) -> dict:
+        profile_parts: bool = True, variants=tuple(VARIANTS)) -> dict:
   steps = {**STEPS, **(steps or {})}
   t_start = time.perf_counter()
   out = {"machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
@@ -369,7 +370,7 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
   log("matmul peak")
   out["matmul_peak_flops"] = peak = matmul_peak()
   for size in sizes:
-    res = bench_train(size, peak, steps[size])
+    res = bench_train(size, peak, steps[size], tuple(variants))
     variants = res.pop("_variants")
     log(f"{size}: inference")
     res["infer"] = bench_infer(variants["condconv"], reps=5 if size == "cpu" else 2)

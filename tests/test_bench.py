@@ -1,0 +1,33 @@
+"""bin/bench's measurement helpers (flexloc_jax.bench). The benchmark prints figures; these tests only check
+that what it measures is what it says, never a speed."""
+import jax
+import numpy as np
+import pytest
+
+from flexloc_jax import bench, train
+
+
+def test_full_keep_keys_keep_every_modality():
+  keys = bench.full_keep_keys(4, 0.5, 3)
+  for k in keys:  # the train step's own draw, from the same rng split
+    keep = train.draw_modality_keep(jax.random.split(k)[0], 1, 4, 0.5)
+    assert bool(np.all(np.asarray(keep)))
+
+
+def test_matmul_peak_is_a_rate():
+  peak = bench.matmul_peak(n=256, reps=2)
+  assert np.isfinite(peak) and peak > 1e6  # FLOP/s of a 256^3 matmul: anything real is above 1 MFLOP/s
+
+
+@pytest.mark.slow
+def test_bench_runs_at_tiny_size():
+  out = bench.run(("tiny",), peer=False, pipeline_check=False, variants=("early", "condconv"))
+  t = out["tiny"]
+  assert t["compiles_per_100_steps"] == 1  # varied masks and dropout draws never recompile
+  for v in ("early", "condconv"):
+    assert t["train"][v]["samples_per_s"] > 0 and 0 < t["train"][v]["mfu"] < 1
+  assert t["overhead"]["condconv_over_early"] > 0
+  assert t["infer"]["batch1_ms"] > 0 and t["infer"]["batch64_samples_per_s"] > 0
+  parts = t["profile"]["condconv"]
+  assert {"backbone_camera", "fusion", "head_and_loss", "optimizer_update"} <= set(parts)
+  assert out["peak_rss_mb"] > 0 and out["matmul_peak_flops"] > 0
