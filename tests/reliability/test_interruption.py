@@ -70,6 +70,7 @@ def test_sigterm_saves_a_checkpoint_and_exits_zero(tiny_root, reference, tmp_pat
   assert_same_state(reference, workdir, make_config(tiny_root))
 
 
+@pytest.mark.slow  # SIGTERM through bin/train is in the default suite; SIGINT is the second signal there
 def test_sigint_in_process_saves_and_raises_interrupted(tiny_root, reference, tmp_path):
   """SIGINT (Ctrl-C) through train_and_evaluate itself: a checkpoint after the current step, Interrupted."""
   workdir = str(tmp_path / "run")

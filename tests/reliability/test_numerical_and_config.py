@@ -45,6 +45,7 @@ def test_numerical_fault_stops_and_keeps_last_good_checkpoint(tiny_root, referen
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.slow  # the same stop in-process is in the default suite; this adds bin/train's exit line
 def test_bin_train_numerical_fault_is_one_line_exit_1(tiny_root, tmp_path):
   # The same hook value as above, so the compiled step is shared through the persistent XLA cache.
   out = subprocess.run(train_cmd(str(tmp_path / "run"), tiny_root, fault_grad_scale_step=3), capture_output=True,
