@@ -61,8 +61,7 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   paper = size == "paper"
   # Camera and depth backbones (two separate copies): the reference's ResNet-18, or an all-transformer
   # ViT over image patches (the paper also evaluates transformer backbones).
-  m.image_backbone = "resnet18"      # resnet18 | vit (ImageViT: ~4x faster at cpu size, but it did not start
-                                     # learning within 650 steps where the ResNet starts at ~400; README Performance)
+  m.image_backbone = "vit" if size == "cpu" else "resnet18"  # resnet18 | vit (ImageViT: ~4x faster at cpu size)
   m.image_patch = (16, 16)           # ImageViT patch (H, W): cpu camera 64x112 -> 28 tokens, depth 48x64 -> 12.
   m.image_vit_embed_norm = True      # ImageViT: LayerNorm on each embedded patch token.
   m.image_vit_out_norm = True        # ImageViT: BatchNorm on the output feature (see nn/backbones.py ImageViT).

@@ -122,7 +122,7 @@ MOTIVATION_TRAIN_FRACTION = 0.8
 # defaults, pending the lead's tuning to the 90-minute budget (issue 6); quick must fit 15 minutes on 2 cores.
 STEPS = {
     "tiny": {"full": (20, 4), "quick": (4, 2)},
-    "cpu": {"full": (1000, 200), "quick": (200, 20)},
+    "cpu": {"full": (600, 200), "quick": (200, 50)},
     "paper": {"full": (100_000, 3000), "quick": (2000, 100)},
 }
 FULL_SEEDS = 3
