@@ -166,15 +166,13 @@ def image_patches(x: jax.Array, patch: Sequence[int]) -> jax.Array:
 
 class ImageViT(nn.Module):
   """All-transformer image backbone (the `cpu` size's camera and depth backbone, chosen for speed; the paper
-  also evaluates transformer backbones): p1 x p2 patches -> tokens + cls -> the cls feature (B, dim), then a
-  BatchNorm over the batch (`sample_weight` keeps masked rows out of its statistics, as in the ResNet).
+  also evaluates transformer backbones): p1 x p2 patches -> tokens + cls -> the cls feature (B, dim), then
+  (`out_norm`) a BatchNorm over the batch, which plays the ResNet's BatchNorm role of scaling between-sample
+  differences to unit size (`sample_weight` keeps masked rows out of its statistics, as in the ResNet).
 
   Its norms are the transformer's, so CLN conditions them exactly as in the radar and audio backbones. Unlike
   those (the reference's design), the raw patches are not normalised per token (`embed_norm` picks whether
   the embedded ones are): per-patch normalisation stretches every flat floor patch's noise to unit variance.
-  The output BatchNorm plays the ResNet's BatchNorm role of scaling the between-sample differences (one
-  car-sized patch of a fixed camera's image) to unit size; without it the cls feature barely depends on the
-  input at initialisation and the model learned nothing in 600 steps (measured, README Performance).
   """
   spec: TransformerSpec
   patch: Sequence[int] = (16, 16)
