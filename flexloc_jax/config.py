@@ -99,7 +99,7 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.mean_scale_cm = 200.0            # Mean = (sigmoid - 0.5) * 2 * scale: predictions span +-200 cm.
   # Starting std of the predicted Gaussians (heads.GaussianHead): 0 = the reference's init (std ~0.7 cm, and
   # hundreds of steps of covariance growth before any model uses its inputs: too many for a cpu budget).
-  m.cov_init_std_cm = 0.0 if paper else 50.0
+  m.cov_init_std_cm = 50.0 if size == "cpu" else 0.0
   m.imagenet_weights = ""            # torchvision ResNet-18 state dict (.safetensors or .pth) for camera/depth.
   m.skip_dropped = True              # Skip a modality's encoder (lax.cond) when no sample of the batch has it.
   # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.

@@ -244,3 +244,15 @@ def test_image_vit_backbone_rejects_indivisible_patch():
   cfg.model.image_backbone, cfg.model.image_patch = "vit", (5, 8)
   with pytest.raises(ValueError, match="camera_hw .* not divisible by config.model.image_patch"):
     models.build_model(cfg)
+
+
+def test_head_starts_at_the_configured_std():
+  """GaussianHead(cov_init_std_cm=s): with zero weights the predicted std per axis is sqrt(s^2 + 1) (the
+  Cholesky diagonal softplus(offset) = s, plus the 1 cm^2 floor); with s = 0 it is the reference's start."""
+  x = jnp.ones((2, 8))
+  for std, want in ((50.0, np.sqrt(50.0 ** 2 + 1)), (0.0, np.sqrt(np.log(2.0) ** 2 + 1))):
+    head = heads.GaussianHead(hidden=8, cov_init_std_cm=std)
+    params = head.init(jax.random.key(0), x)
+    params = jax.tree.map(jnp.zeros_like, params)
+    _, cov = head.apply(params, x)
+    np.testing.assert_allclose(np.sqrt(np.asarray(cov)[:, [0, 1], [0, 1]]), want, rtol=1e-5)
