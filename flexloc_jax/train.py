@@ -415,6 +415,22 @@ def log(msg: str) -> None:
 # ------------------------------------------------------------------------------------------ pretraining
 
 
+def merge_pretrained(target, pretrained):
+  """`target` (a nested dict of arrays) with every leaf that `pretrained` also has replaced by its value; a
+  leaf of `pretrained` that `target` lacks, or of another shape, is an error naming its path."""
+  out = dict(flax.core.unfreeze(target))
+  for key, value in flax.core.unfreeze(pretrained).items():
+    if key not in out:
+      raise ValueError(f"pretrained backbone: {key!r} is not in the model (has {sorted(out)})")
+    if isinstance(value, dict):
+      out[key] = merge_pretrained(out[key], value)
+    else:
+      if tuple(np.shape(value)) != tuple(np.shape(out[key])):
+        raise ValueError(f"pretrained backbone: {key!r} has shape {np.shape(value)}, the model {np.shape(out[key])}")
+      out[key] = jnp.asarray(value)
+  return out
+
+
 def pretrain_backbones(config, workdir: str, train_split, mesh=None) -> dict:
   """The paper's backbone pretraining: each transformer backbone (audio, radar) is trained alone (its
   modality only, no conditioning) on the first `pretrain.frames` frames of training view `pretrain.view`.
@@ -682,7 +698,9 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stop) -
       pre = pretrain_backbones(config, workdir, splits["train"], mesh)
       params = flax.core.unfreeze(state.params)
       for modality, backbone in pre.items():
-        params[f"{modality}_backbone"] = jax.tree.map(jnp.asarray, backbone)
+        # Leaf by leaf: the model's backbone may hold more than the pretrained one (the cross_attention
+        # variant's cond_xattn_* layers inside the encoder), which keep their initial values.
+        params[f"{modality}_backbone"] = merge_pretrained(params[f"{modality}_backbone"], backbone)
       state = state.replace(params=params, opt_state=tx.init(params))
     state = sharding.put_global(state, state_sh)
 

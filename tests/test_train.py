@@ -133,3 +133,15 @@ def test_bin_train_rejects_bad_config_before_compute(tmp_path):
                            capture_output=True, text=True, env=env)
   assert no_data.returncode == 1 and no_data.stderr.strip().startswith("error: config.data.root")
   assert len(no_data.stderr.strip().splitlines()) == 1
+
+
+def test_merge_pretrained_keeps_extra_model_layers():
+  """A pretrained backbone replaces only the leaves it has (cross_attention's extra layers stay)."""
+  target = {"enc": {"attn_0": {"k": np.zeros(2)}, "cond_xattn_0": {"k": np.ones(3)}}, "pos": np.zeros((1, 4))}
+  pre = {"enc": {"attn_0": {"k": np.full(2, 7.0)}}, "pos": np.full((1, 4), 2.0)}
+  out = train.merge_pretrained(target, pre)
+  np.testing.assert_array_equal(out["enc"]["attn_0"]["k"], [7.0, 7.0])
+  np.testing.assert_array_equal(out["enc"]["cond_xattn_0"]["k"], [1.0, 1.0, 1.0])
+  np.testing.assert_array_equal(out["pos"], np.full((1, 4), 2.0))
+  with pytest.raises(ValueError, match="'pos' has shape"):
+    train.merge_pretrained(target, {"pos": np.zeros(3)})
