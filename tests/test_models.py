@@ -212,7 +212,9 @@ def test_summary_binary_prints_json():
   assert len(bad.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("cond,image_backbone", [("condconv", "resnet18"), ("cln", "vit"), ("late", "vit")])
+@pytest.mark.parametrize("cond,image_backbone", [
+    pytest.param("condconv", "resnet18", marks=pytest.mark.slow), ("cln", "vit"),
+    pytest.param("late", "vit", marks=pytest.mark.slow)])
 def test_skipping_dropped_modalities_changes_nothing(cond, image_backbone):
   """lax.cond-skipped encoders (model.skip_dropped) give the same loss, gradients and BatchNorm updates as
   running every encoder on zeroed inputs, when whole modalities are dropped from the batch."""
