@@ -196,13 +196,7 @@ def bench_infer(v: _Variant, reps: int) -> dict:
   for rows in (1, 64):
     batch = {k: jnp.asarray(a) for k, a in train.host_inputs(sharding._random_batch(v.cfg, rows)).items()}
     f = jax.jit(eval_fn).lower(variables, batch).compile()
-    _block(f(variables, batch))
-    ts = []
-    for _ in range(reps if rows == 64 else 4 * reps):
-      t0 = time.perf_counter()
-      _block(f(variables, batch))
-      ts.append(time.perf_counter() - t0)
-    med = float(np.median(ts))
+    med = _time(f, variables, batch, reps=reps if rows == 64 else 4 * reps)
     if rows == 1:
       out["batch1_ms"] = 1000 * med
     else:

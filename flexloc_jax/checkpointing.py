@@ -42,6 +42,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from flexloc_jax.fileio import fsync_dir
+
 ITEMS = ("model", "opt", "data", "meta")
 MANIFEST = "MANIFEST.json"
 QUARANTINE = "quarantine"
@@ -85,20 +87,7 @@ def write_manifest(step_dir: str) -> None:
     fh.flush()
     os.fsync(fh.fileno())
   os.replace(tmp, os.path.join(step_dir, MANIFEST))
-  _fsync_dir(step_dir)
-
-
-def _fsync_dir(path: str) -> None:
-  try:
-    fd = os.open(path, os.O_RDONLY)
-  except OSError:
-    return
-  try:
-    os.fsync(fd)
-  except OSError:
-    pass
-  finally:
-    os.close(fd)
+  fsync_dir(step_dir)
 
 
 def has_manifest(step_dir: str) -> bool:
@@ -151,7 +140,7 @@ def quarantine(workdir: str, directory: str, step: int, why: str) -> str:
   kind = os.path.basename(os.path.normpath(directory))
   dest = os.path.join(dest_root, f"{kind}-{step}-{why}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
   os.rename(os.path.join(directory, str(step)), dest)
-  _fsync_dir(directory)
+  fsync_dir(directory)
   return dest
 
 

@@ -37,6 +37,7 @@ import h5py
 import numpy as np
 
 from flexloc_jax import pose as pose_lib
+from flexloc_jax.fileio import fsync_dir
 from flexloc_jax.data import MODALITIES
 
 # Modality -> (file stem, dataset name) actually consumed by FlexLoc (FL cacher `valid_mods`).
@@ -321,7 +322,7 @@ class SplitWriter:
       if os.path.lexists(self.split_dir):
         raise FileExistsError(f"{self.split_dir}: appeared while writing; refusing to overwrite it")
       os.rename(self._tmp_dir, self.split_dir)
-      _fsync_dir(os.path.dirname(self.split_dir))
+      fsync_dir(os.path.dirname(self.split_dir))
       self._closed = True
     except BaseException:
       self.abort()
@@ -350,20 +351,6 @@ def _limit_metadata_cache(f: h5py.File) -> h5py.File:
   mdc.set_initial_size, mdc.initial_size, mdc.min_size, mdc.max_size = True, 512 << 10, 128 << 10, 1 << 20
   f.id.set_mdc_config(mdc)
   return f
-
-
-def _fsync_dir(path: str) -> None:
-  """fsyncs a directory so a rename inside it survives a crash (no-op where unsupported)."""
-  try:
-    fd = os.open(path, os.O_RDONLY)
-  except OSError:
-    return
-  try:
-    os.fsync(fd)
-  except OSError:
-    pass
-  finally:
-    os.close(fd)
 
 
 # ---------------------------------------------------------------------------------------------- reader

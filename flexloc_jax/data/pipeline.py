@@ -35,6 +35,7 @@ import numpy as np
 
 from flexloc_jax import pose as pose_lib
 from flexloc_jax.data import gdtm
+from flexloc_jax.fileio import fsync_dir
 
 # Bump whenever the cached arrays would change for the same inputs and config.
 PIPELINE_VERSION = 2  # 2: non-finite radar/audio samples are masked (gdtm.Frame.nonfinite), not cached.
@@ -449,14 +450,14 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
       json.dump(meta, fh, indent=1)
       fh.flush()
       os.fsync(fh.fileno())
-    gdtm._fsync_dir(tmp_dir)
+    fsync_dir(tmp_dir)
     try:
       os.rename(tmp_dir, final_dir)
     except OSError:
       if not os.path.isfile(os.path.join(final_dir, META_FILE)):
         raise
       shutil.rmtree(tmp_dir, ignore_errors=True)  # Another process finished the same cache first; use it.
-    gdtm._fsync_dir(cache_root)
+    fsync_dir(cache_root)
   except BaseException:  # Including KeyboardInterrupt: leave no half cache behind.
     if frames is not None:
       frames.close()  # Stops the reader thread and closes the HDF5 files.
