@@ -250,7 +250,7 @@ def profile(v: _Variant, reps: int) -> dict:
       return jnp.sum(y ** 2)
     out[f"backbone_{modality}"] = _time(grad(loss), variables["params"], reps=reps)
   # Adapters (+ hypernetworks under CondConv), all modalities.
-  feat_dim = {m: (spec.resnet_width * 8 if not spec.token_backbone(m) else spec.vit.dim) for m in spec.modalities}
+  feat_dim = {m: spec.feature_dim(m) for m in spec.modalities}
   pose = batch["pose7"].reshape(rows, 7)
 
   class Adapters(nn.Module):

@@ -61,7 +61,9 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   paper = size == "paper"
   # Camera and depth backbones (two separate copies): the reference's ResNet-18, or an all-transformer
   # ViT over image patches (the paper also evaluates transformer backbones).
-  m.image_backbone = "vit" if size == "cpu" else "resnet18"  # resnet18 | vit (ImageViT: ~4x faster at cpu size)
+  m.image_backbone = "cnn" if size == "cpu" else "resnet18"  # resnet18 | cnn (SmallCNN) | vit (ImageViT)
+  m.cnn_widths = (16, 32, 64, 64)    # SmallCNN: channels of its 3x3 stride-2 convs (cpu camera 64x112 -> 4x7).
+  m.cnn_features = 128               # SmallCNN: output feature width (dense layer over the flattened map).
   m.image_patch = (16, 16)           # ImageViT patch (H, W): cpu camera 64x112 -> 28 tokens, depth 48x64 -> 12.
   m.image_vit_embed_norm = True      # ImageViT: LayerNorm on each embedded patch token.
   m.image_vit_out_norm = True        # ImageViT: BatchNorm on the output feature (see nn/backbones.py ImageViT).
@@ -102,6 +104,8 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.cov_init_std_cm = 50.0 if size == "cpu" else 0.0
   m.imagenet_weights = ""            # torchvision ResNet-18 state dict (.safetensors or .pth) for camera/depth.
   m.skip_dropped = True              # Skip a modality's encoder (lax.cond) when no sample of the batch has it.
+  m.skip_dropped_convs = False       # ... also for convolutional backbones (XLA CPU runs a conv's backward
+                                     # inside a conditional 15-20x slower: models.ModelSpec.skips).
   # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.
   m.late_mean_scale_cm = (400.0, 250.0, 600.0)  # Local-frame (x, y, z) mean range in cm: nodes 2-3 m out, pitched
                                                 # down, see the car up to ~6 m ahead and ~2.5 m below.
@@ -134,11 +138,16 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   # training view before the main training; their weights are then loaded into the model.
   p = c.pretrain = ml_collections.ConfigDict()
   p.enabled = True                   # Run the stage before training from scratch (skipped on resume).
-  p.modalities = ("audio", "radar")  # Backbones pretrained alone.
+  # Backbones pretrained alone. The paper's camera/depth ResNets start from ImageNet weights instead
+  # (model.imagenet_weights); at cpu size, with no ImageNet weights for its SmallCNN, they are pretrained
+  # here too, the same for every variant.
+  p.modalities = ("camera", "depth", "audio", "radar") if size == "cpu" else ("audio", "radar")
   p.view = 0                         # Training view (index within the train split) used.
   p.frames = 4500                    # Frames of that view used (5 min at 15 Hz).
   p.steps = {"tiny": 4, "cpu": 300, "paper": 3000}[size]  # Steps per backbone.
   p.learning_rate = 5e-4             # Adam learning rate of the stage.
+  p.cache_dir = ""                   # Where pretrained backbones are cached, keyed by a hash of what they depend
+                                     # on; "" = <workdir>/pretrain. Runs sharing it pretrain each backbone once.
 
   # ---------------------------------------------------------------- sharding
   # Data parallel over every device of every process (flexloc_jax/sharding.py): one jitted SPMD program over

@@ -102,7 +102,7 @@ class LateFusion(nn.Module):
                                  name=f"{modality}_head")(tok)
 
       shapes = (jax.ShapeDtypeStruct((b * n, 3), jnp.float32), jax.ShapeDtypeStruct((b * n, 3, 3), jnp.float32))
-      mean, cov = models.skip_if_absent(self, s, jnp.any(avail), observe, shapes, x, avail)
+      mean, cov = models.skip_if_absent(self, s, modality, jnp.any(avail), observe, shapes, x, avail)
       means.append(mean.reshape(b, n, 3))
       covs.append(cov.reshape(b, n, 3, 3))
     return {"local_mean": jnp.stack(means, 2), "local_cov": jnp.stack(covs, 2)}

@@ -27,7 +27,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from flexloc_jax.nn.backbones import (AudioEncoder, ImageViT, RadarViT, ResNet18, TransformerSpec,
+from flexloc_jax.nn.backbones import (AudioEncoder, ImageViT, RadarViT, ResNet18, SmallCNN, TransformerSpec,
                                      resnet_frozen_prefixes)
 from flexloc_jax.nn.conditional import CondConvHyperNet, PoseExpand, cond_conv1d
 from flexloc_jax.nn import heads
@@ -37,6 +37,7 @@ from flexloc_jax.nn.transformer import Attention, TransformerEncoder
 
 CONDITIONINGS = ("none", "condconv", "cln", "condconv+cln", "pose_token", "cross_attention")
 IMAGE_MODALITIES = ("camera", "depth")
+IMAGE_BACKBONES = ("resnet18", "cnn", "vit")
 COND_PREFIX = "cond_"  # Every pose network's module name starts with this (counted as conditioning params).
 
 
@@ -45,7 +46,9 @@ class ModelSpec:
   """Everything the model needs from the config, hashable (a Flax module attribute)."""
   conditioning: str = "condconv"
   modalities: Sequence[str] = ("camera", "depth", "audio", "radar")
-  image_backbone: str = "resnet18"   # camera/depth backbone: 'resnet18' or 'vit' (ImageViT)
+  image_backbone: str = "resnet18"   # camera/depth backbone: 'resnet18', 'cnn' (SmallCNN) or 'vit' (ImageViT)
+  cnn_widths: Sequence[int] = (16, 32, 64, 64)
+  cnn_features: int = 128
   image_patch: Sequence[int] = (16, 16)
   image_vit_embed_norm: bool = True
   image_vit_out_norm: bool = True
@@ -70,6 +73,7 @@ class ModelSpec:
   mean_scale_cm: float = 200.0
   cov_init_std_cm: float = 0.0
   skip_dropped: bool = True  # Skip (lax.cond) a modality's encoder when no sample of the batch has it.
+  skip_dropped_convs: bool = False  # ... also when its backbone is convolutional (see `skips`).
 
   @property
   def condconv(self) -> bool:
@@ -86,6 +90,25 @@ class ModelSpec:
   def token_backbone(self, modality: str) -> bool:
     """True when the modality's backbone is a transformer (has tokens a pose token / context can join)."""
     return modality not in IMAGE_MODALITIES or self.image_backbone == "vit"
+
+  def skips(self, modality: str) -> bool:
+    """True when a batch without `modality` skips its encoder (`skip_if_absent`). Convolutional backbones
+    skip only with `skip_dropped_convs`: under XLA's CPU backend a convolution's backward inside a
+    conditional runs 15-20x slower than outside it (measured fwd+bwd at cpu shapes, 96 images: SmallCNN
+    96 ms -> 1962 ms, ResNet-18 width 16 311 ms -> 4533 ms), far more than the half of the steps it saves."""
+    return self.skip_dropped and (self.token_backbone(modality) or self.skip_dropped_convs)
+
+  def num_cln_layers(self, modality: str) -> int:
+    """Conditional norms in the modality's backbone (each gets one (dgamma, dbeta) pair per sample)."""
+    if self.token_backbone(modality):
+      return TransformerEncoder.num_cln_layers(self.vit.depth)
+    return len(self.cnn_widths) if self.image_backbone == "cnn" else ResNet18.NUM_CLN_LAYERS
+
+  def feature_dim(self, modality: str) -> int:
+    """Width of the modality's backbone feature."""
+    if self.token_backbone(modality):
+      return self.vit.dim
+    return self.cnn_features if self.image_backbone == "cnn" else 8 * self.resnet_width
 
   def slot_tokens(self, modality: str) -> int:
     """Fusion tokens one (modality, node) slot contributes."""
@@ -104,8 +127,8 @@ class ModelSpec:
     unknown = set(config.data.modalities) - {"camera", "depth", "audio", "radar"}
     if unknown:
       raise ValueError(f"config.data.modalities: unknown {sorted(unknown)}; expected camera/depth/audio/radar")
-    if m.image_backbone not in ("resnet18", "vit"):
-      raise ValueError(f"config.model.image_backbone: {m.image_backbone!r}; expected 'resnet18' or 'vit'")
+    if m.image_backbone not in IMAGE_BACKBONES:
+      raise ValueError(f"config.model.image_backbone: {m.image_backbone!r}; expected one of {IMAGE_BACKBONES}")
     d = config.data
     if m.image_backbone == "vit":
       for name, hw in (("camera_hw", d.camera_hw), ("depth_hw", d.depth_hw)):
@@ -121,9 +144,11 @@ class ModelSpec:
                              m.dropout, 0.0, pos_len=0)
     return cls(conditioning=m.conditioning, modalities=tuple(config.data.modalities),
                image_backbone=m.image_backbone, image_patch=tuple(m.image_patch),
+               cnn_widths=tuple(m.cnn_widths), cnn_features=int(m.cnn_features),
                image_vit_embed_norm=bool(m.image_vit_embed_norm), image_vit_out_norm=bool(m.image_vit_out_norm),
                camera_hw=tuple(d.camera_hw),
                depth_hw=tuple(d.depth_hw), radar_hw=tuple(d.radar_hw), skip_dropped=bool(m.skip_dropped),
+               skip_dropped_convs=bool(m.skip_dropped_convs),
                resnet_width=m.resnet_width, resnet_frozen_stages=m.resnet_frozen_stages, vit=vit,
                audio_pos_len=m.audio_pos_len, radar_patch=tuple(m.radar_patch), audio_window=m.audio_window,
                audio_hop=m.audio_hop, adapter_hidden=m.adapter_hidden, token_dim=m.token_dim, fusion=fusion,
@@ -155,6 +180,8 @@ def make_backbone(spec: ModelSpec, modality: str) -> nn.Module:
       hw = spec.camera_hw if modality == "camera" else spec.depth_hw
       return ImageViT(dataclasses.replace(spec.vit, pos_len=_tokens(hw, spec.image_patch) + 1), spec.image_patch,
                       embed_norm=spec.image_vit_embed_norm, out_norm=spec.image_vit_out_norm, name=name)
+    if spec.image_backbone == "cnn":
+      return SmallCNN(spec.cnn_widths, spec.cnn_features, name=name)
     return ResNet18(spec.resnet_width, name=name)
   if modality == "radar":
     # pos_len = patches + 1: 65 at the reference's 256x16 map and 16x4 patches.
@@ -175,13 +202,13 @@ def encode_features(spec: ModelSpec, modality: str, x, avail, *, train: bool, **
   return make_backbone(spec, modality)(x, train=train, **kw)
 
 
-def skip_if_absent(mdl: nn.Module, spec: ModelSpec, present, fn, out_shapes, *operands):
+def skip_if_absent(mdl: nn.Module, spec: ModelSpec, modality: str, present, fn, out_shapes, *operands):
   """`fn(mdl, *operands)`, or zeros shaped like `out_shapes` without running `fn` when `present` (a traced
   bool scalar) is False: a modality that no sample of the batch has (dropped by per-batch modality dropout,
   or missing) costs nothing, forward and backward (`jax.lax.cond` through `flax.linen.cond`). Its outputs
   are masked downstream either way, so the result is the same as running `fn`. Initialisation always runs
-  `fn` (it creates the parameters)."""
-  if mdl.is_initializing() or not spec.skip_dropped:
+  `fn` (it creates the parameters). `spec.skips(modality)` False: always runs `fn`."""
+  if mdl.is_initializing() or not spec.skips(modality):
     return fn(mdl, *operands)
   zeros = lambda _mdl, *_: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), out_shapes)
   return nn.cond(present, fn, zeros, mdl, *operands)
@@ -194,8 +221,7 @@ def encode_slot(spec: ModelSpec, modality: str, x, avail, pose, *, train: bool):
   s = spec
   kw = {}
   if s.cln:
-    num = ResNet18.NUM_CLN_LAYERS if not s.token_backbone(modality) else \
-        TransformerEncoder.num_cln_layers(s.vit.depth)
+    num = s.num_cln_layers(modality)
     kw["cln"] = PoseExpand(num, s.pose_expand_hidden, name=f"{COND_PREFIX}expand_{modality}")(pose)
   if s.token_backbone(modality) and s.conditioning in ("pose_token", "cross_attention"):
     emb = Linear(s.vit.dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)  # (B*N, dim)
@@ -239,7 +265,7 @@ class FlexLoc(nn.Module):
       kt = s.slot_tokens(modality)
       encode = lambda mdl, x, avail, pose, modality=modality: encode_slot(mdl.spec, modality, x, avail, pose,
                                                                            train=train)
-      tok = skip_if_absent(self, s, jnp.any(avail), encode,
+      tok = skip_if_absent(self, s, modality, jnp.any(avail), encode,
                            jax.ShapeDtypeStruct((b * n, kt, s.token_dim), jnp.float32), x, avail, pose)
       tokens.append(tok.reshape(b, n * kt, s.token_dim))                # node-major, then kernel
       token_mask.append(jnp.repeat(modality_mask[:, :, mi], kt, axis=1))  # (B, N*kt)

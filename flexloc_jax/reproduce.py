@@ -147,6 +147,9 @@ class Run:
     out = {"seed": self.seed, "train.num_steps": self.steps, "pretrain.steps": self.pretrain_steps}
     if self.data_root:
       out["data.root"] = self.data_root
+    # Every run of the reproduction shares one pretraining cache (files keyed by what they depend on, so the
+    # variants of one seed pretrain each backbone once; train.pretrain_backbones).
+    out["pretrain.cache_dir"] = os.path.join(os.path.dirname(os.path.dirname(self.workdir)), "pretrain-cache")
     out.update(dict(self.row.overrides))
     if self.row.select_last:
       out["train.eval_every"] = self.steps
@@ -250,7 +253,8 @@ def run_finished(run: Run) -> bool:
 
 def _identity(run: Run) -> dict:
   """What a workdir must have been started with to be resumed (steps may grow)."""
-  o = {k: v for k, v in run.overrides().items() if k not in ("train.num_steps", "train.eval_every", "data.root")}
+  o = {k: v for k, v in run.overrides().items() if k not in ("train.num_steps", "train.eval_every", "data.root",
+                                                                    "pretrain.cache_dir")}
   return {"config": f"configs/{run.row.config}.py:{run.size}", "overrides": json.loads(json.dumps(o))}
 
 

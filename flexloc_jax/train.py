@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import collections.abc
 import functools
+import hashlib
 import json
 import math
 import os
@@ -415,15 +416,18 @@ def log(msg: str) -> None:
 # ------------------------------------------------------------------------------------------ pretraining
 
 
-def merge_pretrained(target, pretrained):
+def merge_pretrained(target, pretrained, absent_ok=lambda key: False):
   """`target` (a nested dict of arrays) with every leaf that `pretrained` also has replaced by its value; a
-  leaf of `pretrained` that `target` lacks, or of another shape, is an error naming its path."""
+  leaf of `pretrained` that `target` lacks, or of another shape, is an error naming its path, unless
+  `absent_ok(key)` for a key the target lacks (such a subtree is dropped)."""
   out = dict(flax.core.unfreeze(target))
   for key, value in flax.core.unfreeze(pretrained).items():
     if key not in out:
+      if absent_ok(key):
+        continue
       raise ValueError(f"pretrained backbone: {key!r} is not in the model (has {sorted(out)})")
     if isinstance(value, dict):
-      out[key] = merge_pretrained(out[key], value)
+      out[key] = merge_pretrained(out[key], value, absent_ok)
     else:
       if tuple(np.shape(value)) != tuple(np.shape(out[key])):
         raise ValueError(f"pretrained backbone: {key!r} has shape {np.shape(value)}, the model {np.shape(out[key])}")
@@ -435,27 +439,35 @@ def pretrain_backbones(config, workdir: str, train_split, mesh=None) -> dict:
   """The paper's backbone pretraining: each transformer backbone (audio, radar) is trained alone (its
   modality only, no conditioning) on the first `pretrain.frames` frames of training view `pretrain.view`.
 
-  The result is cached as `<workdir>/pretrain/<modality>.msgpack` (written atomically, by process 0), so a
-  resumed run does not pretrain again. `mesh`: data parallel as the main loop (default: every device).
-  Returns {modality: backbone params} (host arrays).
+  The result is cached as `<cache>/<modality>-<key>.msgpack` (written atomically, by process 0), where
+  `<cache>` is `pretrain.cache_dir` (default `<workdir>/pretrain`) and `<key>` a hash of everything the
+  pretraining depends on (its config, seed and frames), so a resumed run does not pretrain again and runs
+  that share a cache directory (bin/reproduce: every variant of one seed) pretrain each backbone once.
+  `mesh`: data parallel as the main loop (default: every device). Returns {modality: backbone params}.
   """
   p = config.pretrain
   out = {}
   idx = np.nonzero(train_split.arrays["view"][:] == p.view)[0][: p.frames]
   if len(idx) < config.train.batch_size:
     raise ValueError(f"pretrain: view {p.view} of the train split has {len(idx)} frames, fewer than the batch size")
+  cache = p.cache_dir or os.path.join(workdir, "pretrain")
   for modality in p.modalities:
-    path = os.path.join(workdir, "pretrain", f"{modality}.msgpack")
-    if os.path.exists(path):
-      with open(path, "rb") as fh:
-        out[modality] = flax.serialization.msgpack_restore(fh.read())
-      continue
     cfg = ml_collections.ConfigDict(config.to_dict())
     cfg.model.conditioning = "none"
     cfg.data.modalities = (modality,)
     cfg.train.learning_rate = p.learning_rate
     cfg.train.modality_keep_prob = 1.0
     m_index = list(config.data.modalities).index(modality)
+    key = _pretrain_key(cfg, config.seed + 1000 + m_index, idx)
+    path = os.path.join(cache, f"{modality}-{key}.msgpack")
+    release = lambda: None
+    if not os.path.exists(path) and p.cache_dir and jax.process_count() == 1:
+      release = _claim_pretraining(path)
+    if os.path.exists(path):
+      with open(path, "rb") as fh:
+        out[modality] = flax.serialization.msgpack_restore(fh.read())
+      log(f"pretrain: {modality} backbone from {path}")
+      continue
     subset = SubsetSplit(train_split, idx)
     select = lambda b: {**b, "modality_mask": b["modality_mask"][..., [m_index]]}
     log(f"pretrain: {modality} backbone, {p.steps} steps on {len(idx)} frames of train view {p.view}")
@@ -468,8 +480,70 @@ def pretrain_backbones(config, workdir: str, train_split, mesh=None) -> dict:
       with open(tmp, "wb") as fh:
         fh.write(flax.serialization.msgpack_serialize(params))
       os.replace(tmp, path)
+    release()
     out[modality] = params
   return out
+
+
+def _claim_pretraining(path: str, poll_s: float = 2.0) -> Callable[[], None]:
+  """With a shared cache, in a single-process run: when another live process is already pretraining `path`
+  (its `<path>.lock` holds that pid), waits until it has written `path` or died, instead of computing the same
+  backbone twice. Otherwise takes the lock. Returns the function that releases it (a no-op when not taken)."""
+  lock = f"{path}.lock"
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  announced = False
+  while not os.path.exists(path):
+    try:
+      fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+      try:
+        text = open(lock).read().strip()
+        age = time.time() - os.path.getmtime(lock)
+      except OSError:
+        continue  # released meanwhile
+      alive = False
+      if text.isdigit():
+        try:
+          os.kill(int(text), 0)
+          alive = True
+        except OSError:
+          pass
+      elif age < 30:
+        alive = True  # just created, the pid not yet written
+      if not alive:  # the holder died: take the lock over
+        try:
+          os.remove(lock)
+        except OSError:
+          pass
+        continue
+      if not announced:
+        log(f"pretrain: waiting for process {text}, which is pretraining {os.path.basename(path)}")
+        announced = True
+      time.sleep(poll_s)
+      continue
+    with os.fdopen(fd, "w") as fh:
+      fh.write(str(os.getpid()))
+
+    def release():
+      try:
+        if open(lock).read().strip() == str(os.getpid()):
+          os.remove(lock)
+      except OSError:
+        pass
+    return release
+  return lambda: None
+
+
+def _pretrain_key(cfg, seed: int, idx) -> str:
+  """A short hash of what one backbone's pretraining depends on: the pretraining config (data, model, the
+  train fields it uses, the pretrain section), the seed, the frames and the data they come from."""
+  d = cfg.to_dict()
+  parts = {"data": {k: v for k, v in d["data"].items() if k not in ("cache_dir", "simulate_if_missing")},
+           "model": d["model"], "pretrain": {k: v for k, v in d["pretrain"].items() if k != "cache_dir"},
+           "train": {k: d["train"][k] for k in ("batch_size", "learning_rate", "mse_weight", "grad_clip_norm")},
+           "seed": seed, "frames": hashlib.sha256(np.asarray(idx, np.int64).tobytes()).hexdigest()}
+  parts["data"]["root"] = os.path.abspath(parts["data"]["root"])
+  return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def _fit(cfg, split, steps: int, *, select=lambda b: b, seed: int, label: str, mesh=None):
@@ -600,9 +674,11 @@ def validate_config(config) -> None:
     h, w = d[name]
     if h < 8 or w < 8:
       raise ValueError(f"config.data.{name} {(h, w)}: ResNet-18 needs inputs of at least 8x8")
-  bad = [x for x in p.modalities if x not in d.modalities or x not in ("audio", "radar")] if p.enabled else []
-  _require(not bad, "pretrain.modalities", f"transformer modalities among config.data.modalities "
-           f"{tuple(x for x in d.modalities if x in ('audio', 'radar'))}", tuple(p.modalities))
+  bad = [x for x in p.modalities if x not in d.modalities] if p.enabled else []
+  _require(not bad, "pretrain.modalities", f"modalities among config.data.modalities {tuple(d.modalities)}",
+           tuple(p.modalities))
+  _require(not (p.enabled and m.imagenet_weights and set(p.modalities) & set(models.IMAGE_MODALITIES)),
+           "pretrain.modalities", "no camera/depth when model.imagenet_weights loads them", tuple(p.modalities))
   _require(p.steps >= 0, "pretrain.steps", ">= 0", p.steps)
   models.ModelSpec.from_config(config)
 
@@ -700,7 +776,11 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stop) -
       for modality, backbone in pre.items():
         # Leaf by leaf: the model's backbone may hold more than the pretrained one (the cross_attention
         # variant's cond_xattn_* layers inside the encoder), which keep their initial values.
-        params[f"{modality}_backbone"] = merge_pretrained(params[f"{modality}_backbone"], backbone)
+        # Under CLN the image backbones' BatchNorms are conditional norms with no parameters of their own, so
+        # the pretrained BatchNorm affines have nowhere to go (as ImageNet BatchNorm weights under CLN).
+        norm_ok = (lambda key: key.startswith("bn")) if model.spec.cln and modality in models.IMAGE_MODALITIES \
+            else (lambda key: False)
+        params[f"{modality}_backbone"] = merge_pretrained(params[f"{modality}_backbone"], backbone, norm_ok)
       state = state.replace(params=params, opt_state=tx.init(params))
     state = sharding.put_global(state, state_sh)
 

@@ -222,6 +222,7 @@ def test_skipping_dropped_modalities_changes_nothing(cond, image_backbone):
   for skip in (True, False):
     cfg = config_lib.get_config(cond, "tiny")
     cfg.model.skip_dropped, cfg.model.image_backbone, cfg.model.image_patch = skip, image_backbone, (8, 8)
+    cfg.model.skip_dropped_convs = skip  # the conv path under cond too (off by default: slow on CPU)
     model = models.build_model(cfg)
     variables = models.init_variables(model, jax.random.key(0), cfg)
     inputs, pose, mask = _random_batch(cfg)
@@ -258,3 +259,47 @@ def test_head_starts_at_the_configured_std():
     params = jax.tree.map(jnp.zeros_like, params)
     _, cov = head.apply(params, x)
     np.testing.assert_allclose(np.sqrt(np.asarray(cov)[:, [0, 1], [0, 1]]), want, rtol=1e-5)
+
+
+def _np_conv3x3_s2(x, w):
+  """Independent reference: (B, H, W, Ci) * (3, 3, Ci, Co), pad 1, stride 2, by explicit taps in numpy."""
+  xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+  h, w_ = (x.shape[1] + 2 - 3) // 2 + 1, (x.shape[2] + 2 - 3) // 2 + 1
+  out = np.zeros((x.shape[0], h, w_, w.shape[-1]))
+  for i in range(3):
+    for j in range(3):
+      out += np.einsum("bhwc,co->bhwo", xp[:, i:i + 2 * h:2, j:j + 2 * w_:2], w[i, j])
+  return out
+
+
+@pytest.mark.parametrize("conditioned", [False, True])
+def test_small_cnn_matches_numpy(conditioned):
+  """SmallCNN (the cpu image backbone) against a numpy loop: 3x3 stride-2 convs, train-mode BatchNorm (batch
+  statistics, biased variance, eps 1e-5) or the per-sample conditional norm, ReLU, flatten, dense, ReLU."""
+  from flexloc_jax.nn.backbones import SmallCNN
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(3, 16, 24, 3)).astype(np.float32)
+  widths = (4, 6)
+  cln = rng.normal(size=(3, len(widths), 2)).astype(np.float32) * 0.5 if conditioned else None
+  mdl = SmallCNN(widths, 5)
+  variables = mdl.init(jax.random.key(0), x, train=False, cln=cln)
+  p = jax.tree.map(np.asarray, variables["params"])
+  if not conditioned:  # non-trivial BatchNorm affine
+    p = {**p, **{f"bn{i + 1}": {"scale": rng.uniform(0.5, 1.5, w).astype(np.float32),
+                                  "bias": rng.normal(size=w).astype(np.float32)} for i, w in enumerate(widths)}}
+  out, _ = mdl.apply({"params": p, "batch_stats": variables.get("batch_stats", {})}, x, train=True, cln=cln,
+                     mutable=["batch_stats"])
+  y = x.astype(np.float64)
+  for i in range(len(widths)):
+    y = _np_conv3x3_s2(y, p[f"conv{i + 1}"]["kernel"])
+    if conditioned:
+      mu = y.mean(axis=(1, 2, 3), keepdims=True)
+      var = y.var(axis=(1, 2, 3), keepdims=True)
+      y = (y - mu) / np.sqrt(var + 1e-5) * (1 + cln[:, i, 0, None, None, None]) + cln[:, i, 1, None, None, None]
+    else:
+      mu, var = y.mean(axis=(0, 1, 2)), y.var(axis=(0, 1, 2))
+      y = (y - mu) / np.sqrt(var + 1e-5) * p[f"bn{i + 1}"]["scale"] + p[f"bn{i + 1}"]["bias"]
+    y = np.maximum(y, 0)
+  y = y.reshape(3, -1) @ p["fc"]["kernel"] + p["fc"]["bias"]
+  np.testing.assert_allclose(np.asarray(out), np.maximum(y, 0), rtol=1e-4, atol=1e-4)
+  assert out.shape == (3, 5)

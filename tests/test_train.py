@@ -47,13 +47,26 @@ def _fixed_loss(cfg, variables, root):
 def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
   cfg = _config(tiny_root, num_steps=12, eval_every=6, log_every=3)
   cfg.pretrain.steps = 2
+  cfg.pretrain.cache_dir = str(tmp_path / "pretrain-cache")
   cfg.model.resnet_frozen_stages = 1
   workdir = str(tmp_path / "run")
   results = train.train_and_evaluate(cfg, workdir)
   assert results["steps"] == 12 and np.isfinite(results["test"]["mean_dist_cm"])
   assert results["train_step_compilations"] == 1  # varying dropout draws and masks never retrace
-  for name in ("config.json", "metrics.jsonl", "results.json", "pretrain/audio.msgpack", "pretrain/radar.msgpack"):
+  for name in ("config.json", "metrics.jsonl", "results.json"):
     assert os.path.exists(os.path.join(workdir, name)), name
+  cached = sorted(os.listdir(cfg.pretrain.cache_dir))
+  assert [n.split("-")[0] for n in cached] == ["audio", "radar"], cached
+  # Another run sharing the cache (another workdir, another variant) loads the same backbones; another seed
+  # pretrains its own.
+  other = _config(tiny_root, num_steps=12, eval_every=6, log_every=3)
+  other.pretrain.steps, other.pretrain.cache_dir, other.model.conditioning = 2, cfg.pretrain.cache_dir, "cln"
+  split = train.open_splits(other, tiny_root, ("train",))["train"]
+  again = train.pretrain_backbones(other, str(tmp_path / "other"), split)
+  assert sorted(os.listdir(cfg.pretrain.cache_dir)) == cached and not os.path.exists(tmp_path / "other")
+  key = train._pretrain_key(cfg, 5, np.arange(4))
+  assert key == train._pretrain_key(config_lib.ml_collections.ConfigDict(cfg.to_dict()), 5, np.arange(4))
+  assert key != train._pretrain_key(cfg, 6, np.arange(4)) and key != train._pretrain_key(cfg, 5, np.arange(5))
   assert sorted(os.listdir(os.path.join(workdir, "checkpoints"))) == ["12", "6"]
   rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
   assert {"train", "val"} <= {r["kind"] for r in rows}
@@ -75,6 +88,7 @@ def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
   pre = models.count_params(latest["params"]["audio_backbone"])
   assert pre > 0 and not np.array_equal(init["params"]["audio_backbone"]["enc"]["pos"],
                                         latest["params"]["audio_backbone"]["enc"]["pos"])
+  assert not np.array_equal(init["params"]["radar_backbone"]["vit"]["pos"], again["radar"]["vit"]["pos"])
 
 
 def test_resume_is_exact(tiny_root, tmp_path):
@@ -145,3 +159,34 @@ def test_merge_pretrained_keeps_extra_model_layers():
   np.testing.assert_array_equal(out["pos"], np.full((1, 4), 2.0))
   with pytest.raises(ValueError, match="'pos' has shape"):
     train.merge_pretrained(target, {"pos": np.zeros(3)})
+  # Under CLN the image backbones' BatchNorms are conditional norms without parameters: their pretrained
+  # affines may be dropped, nothing else.
+  pre_bn = {"conv1": {"kernel": np.ones(2)}, "bn1": {"scale": np.ones(2)}}
+  out = train.merge_pretrained({"conv1": {"kernel": np.zeros(2)}}, pre_bn, lambda k: k.startswith("bn"))
+  assert sorted(out) == ["conv1"] and out["conv1"]["kernel"][0] == 1.0
+  with pytest.raises(ValueError, match="'bn1' is not in the model"):
+    train.merge_pretrained({"conv1": {"kernel": np.zeros(2)}}, pre_bn)
+
+
+def test_shared_pretraining_waits_for_a_live_holder_and_takes_over_a_dead_one(tmp_path):
+  import threading
+  path = str(tmp_path / "cache" / "radar-abc.msgpack")
+  os.makedirs(os.path.dirname(path))
+  # A live holder (this process's parent stands in for another trainer): wait until it writes the file.
+  with open(f"{path}.lock", "w") as fh:
+    fh.write(str(os.getppid()))
+  threading.Timer(0.3, lambda: open(path, "wb").write(b"x")).start()
+  release = train._claim_pretraining(path, poll_s=0.05)
+  assert os.path.exists(path) and os.path.exists(f"{path}.lock")  # not ours: left alone
+  release()
+  assert os.path.exists(f"{path}.lock")
+  # A dead holder: its lock is taken over, and released by the new holder.
+  os.remove(path)
+  dead = subprocess.Popen([sys.executable, "-c", "pass"])
+  dead.wait()
+  with open(f"{path}.lock", "w") as fh:
+    fh.write(str(dead.pid))
+  release = train._claim_pretraining(path, poll_s=0.05)
+  assert open(f"{path}.lock").read() == str(os.getpid())
+  release()
+  assert not os.path.exists(f"{path}.lock")

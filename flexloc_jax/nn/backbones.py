@@ -3,6 +3,7 @@
 Every backbone maps one (sample, node) input to one feature vector; the model folds nodes into the batch.
   ResNet18     (B, H, W, 3) float      -> (B, 8 * width)      torchvision resnet18 without fc
   ImageViT     (B, H, W, 3) float      -> (B, dim)            p1xp2 patches -> (H/p1)(W/p2) tokens + cls
+  SmallCNN     (B, H, W, 3) float      -> (B, features)       stride-2 3x3 convs, flattened (keeps position)
   RadarViT     (B, 256, 16) float      -> (B, dim)            16x4 patches -> 64 tokens + cls
   AudioEncoder (B, 4, 1056) float      -> (B, dim)            23 windows of 88 samples, hop 44 + cls
 `cln` arguments carry the per-sample (dgamma, dbeta) pairs of every conditioned norm, (B, L, 2).
@@ -76,6 +77,32 @@ class ResNet18(nn.Module):
                        name=f"layer{stage + 1}_{j}")(x, train=train, cln_pairs=pairs,
                                                      sample_weight=sample_weight)
     return jnp.mean(x, axis=(1, 2))                                  # (B, 8w)
+
+
+class SmallCNN(nn.Module):
+  """A small strided CNN (the `cpu` size's camera and depth backbone): 3x3 stride-2 convolutions of `widths`
+  channels, each followed by a norm and ReLU, then the final map flattened into a dense `features` layer.
+
+  Unlike ResNet-18's global average pooling, the flatten keeps where in the image each activation is, which is
+  what localization needs: at cpu size the car is a few pixels, and a pooled backbone has to recover its image
+  position from padding effects (the ResNet and cls-token ViT stayed on the input-independent plateau for
+  hundreds of steps). With `cln` (B, len(widths), 2) each conv's BatchNorm becomes a conditional norm, as the
+  ResNet's block norms. `sample_weight` (B,) keeps masked rows out of the BatchNorm statistics.
+  """
+  widths: Sequence[int] = (16, 32, 64, 64)
+  features: int = 128
+
+  @nn.compact
+  def __call__(self, x, *, train: bool, cln: Optional[jax.Array] = None, sample_weight=None):
+    for i, w in enumerate(self.widths):
+      x = _conv(w, 3, 2, f"conv{i + 1}")(x)
+      if cln is not None:
+        x = cond_norm(x, cln[:, i], num_axes=3)
+      else:
+        x = BatchNorm(name=f"bn{i + 1}")(x, train, sample_weight)
+      x = nn.relu(x)
+    x = x.reshape(x.shape[0], -1)
+    return nn.relu(Linear(self.features, name="fc")(x))
 
 
 def resnet_frozen_prefixes(frozen_stages: int) -> tuple[str, ...]:

@@ -88,7 +88,7 @@ def test_gradient_clipping_in_config_clips_the_global_norm():
     ("train.keep_checkpoints", 0, "config.train.keep_checkpoints: expected >= 1"),
     ("train.learning_rate", float("nan"), "config.train.learning_rate: expected a finite value > 0"),
     ("train.fault_kill_in_save_phase", "later", "config.train.fault_kill_in_save_phase"),
-    ("pretrain.modalities", ("camera",), "config.pretrain.modalities: expected transformer modalities"),
+    ("pretrain.modalities", ("lidar",), "config.pretrain.modalities: expected modalities among config.data.modalities"),
     ("data.modalities", ("camera", "sonar"), "config.data.modalities: unknown ['sonar']"),
     ("data.root", "/nonexistent/flexloc-data", "config.data.root: /nonexistent/flexloc-data does not exist"),
 ])
