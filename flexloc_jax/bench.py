@@ -16,6 +16,8 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              varied dropout draws and random missing sensors: 1 = compiled once
   S.profile                  time breakdown (fwd + bwd of each part alone at the step's shapes): backbone per
                              modality, adapters + hypernetworks, fusion, head + loss, optimizer update
+  S.conv_under_cond          fwd + bwd of the size's image backbone on the step's camera images, plain and
+                             inside `lax.cond` (why convolutional encoders are not skipped: ModelSpec.skips)
   pipeline.batches_per_s     BatchIterator (cpu dataset, train split) against train_consumes_batches_per_s
   peak_rss_mb                peak resident memory of this process (it ran all the train steps above)
   peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours / torch 2.13 CPU,
@@ -298,6 +300,28 @@ def profile(v: _Variant, reps: int) -> dict:
   return out
 
 
+def conv_under_cond(v: _Variant, reps: int) -> dict:
+  """The camera backbone's fwd + bwd on the step's camera images (B*N of them), plain and inside `lax.cond`
+  (XLA's CPU backend runs the convolutions' backward inside a conditional far slower)."""
+  cfg, spec = v.cfg, v.model.spec
+  b, n = BATCH[cfg.size], cfg.data.num_nodes
+  x = jnp.ones((b * n, *cfg.data.camera_hw, 3), jnp.float32)
+  mdl = models.make_backbone(spec, "camera")
+  variables = jax.jit(lambda k: mdl.init(k, x, train=False))(jax.random.key(0))
+
+  def loss(p, x):
+    y, _ = mdl.apply({**variables, "params": p}, x, train=True, rngs={"dropout": jax.random.key(0)},
+                     mutable=["batch_stats"])
+    return jnp.sum(y ** 2)
+  grad = jax.grad(loss)
+  zeros = lambda p, x: jax.tree.map(jnp.zeros_like, p)
+  plain = _time(jax.jit(grad), variables["params"], x, reps=reps)
+  under = _time(jax.jit(lambda p, x: jax.lax.cond(x[0, 0, 0, 0] > -1, grad, zeros, p, x)), variables["params"], x,
+                reps=reps)
+  return {"backbone": spec.image_backbone, "images": b * n, "plain_s": plain, "under_cond_s": under,
+          "ratio": under / plain}
+
+
 def bench_pipeline(consumes_batches_per_s: float, batches: int = 30) -> dict:
   """Batches/s of the training BatchIterator over the cpu dataset (built or simulated if missing)."""
   cfg = config_lib.get_config("condconv", "cpu")
@@ -372,6 +396,8 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
       log(f"{size}: profile breakdown (condconv)")
       res["profile"] = {"condconv": profile(variants["condconv"], reps=5 if size == "cpu" else 2),
                         "condconv_full_step_s": res["train"]["condconv"]["full_step_s"]}
+      log(f"{size}: image backbone under lax.cond")
+      res["conv_under_cond"] = conv_under_cond(variants["condconv"], reps=3 if size == "cpu" else 1)
     out[size] = res
     del variants
   if pipeline_check and "cpu" in sizes:

@@ -114,7 +114,9 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   t = c.train = ml_collections.ConfigDict()
   t.num_steps = {"tiny": 20, "cpu": 3000, "paper": 100_000}[size]  # Total training steps.
   t.batch_size = {"tiny": 4, "cpu": 32, "paper": 64}[size]         # Global batch size.
-  t.learning_rate = 5e-5 if "cln" in conditioning and "condconv" not in conditioning else 5e-4  # Reference: CondConv 5e-4, CLN 5e-5.
+  # Reference: CondConv 5e-4, CLN 5e-5 (for its long schedule). At cpu size every variant uses 5e-4: with 5e-5
+  # CLN was still on the initial plateau at step 300, where the 5e-4 variants had left it (issue 6).
+  t.learning_rate = 5e-5 if "cln" in conditioning and "condconv" not in conditioning and size != "cpu" else 5e-4
   t.mse_weight = 0.05                # Loss = Gaussian NLL + mse_weight * MSE.
   t.modality_keep_prob = 0.5         # Modality dropout: each modality kept with this probability.
   t.per_sample_dropout = False       # Draw the modality dropout per sample instead of per batch.

@@ -118,11 +118,12 @@ PLAN = (
 )
 MOTIVATION_TRAIN_FRACTION = 0.8
 
-# (train.num_steps, pretrain.steps per backbone) per size and mode. The full `cpu` numbers are the config
-# defaults, pending the lead's tuning to the 90-minute budget (issue 6); quick must fit 15 minutes on 2 cores.
+# (train.num_steps, pretrain.steps per backbone) per size and mode. cpu full: the 25 runs within 90 minutes on
+# 2 cores (--jobs=2, ~7 minutes a run); every model has left the initial plateau by ~350 steps. quick: a smoke
+# run of the whole plan within 15 minutes (too short for the models to learn).
 STEPS = {
     "tiny": {"full": (20, 4), "quick": (4, 2)},
-    "cpu": {"full": (600, 200), "quick": (200, 50)},
+    "cpu": {"full": (500, 200), "quick": (60, 20)},
     "paper": {"full": (100_000, 3000), "quick": (2000, 100)},
 }
 FULL_SEEDS = 3
@@ -448,8 +449,32 @@ def collect(runs: Sequence[Run], outcomes: Optional[dict] = None) -> dict:
       if split == "test":
         r["summary"] = _read_json(os.path.join(run.eval_dir(split), "summary.json"))
         r["errors"] = _read_errors(os.path.join(run.eval_dir(split), "predictions.csv"), headline)
+        r["spread"] = _read_spread(os.path.join(run.eval_dir(split), "predictions.csv"), headline)
+    r["train_dist_end"] = _train_dist_end(os.path.join(run.workdir, "metrics.jsonl"))
     entry["runs"].append(r)
   return rows
+
+
+def _read_spread(path: str, estimator: str) -> dict:
+  """RMS distance of the predictions (and of the ground truth) from their own mean over the test frames, cm:
+  a model that ignores its inputs predicts nearly the same point everywhere (spread ~0)."""
+  with open(path, newline="") as fh:
+    rows = [r for r in csv.DictReader(fh) if r["estimator"] == estimator]
+  pred = np.asarray([[float(r["pred_x_cm"]), float(r["pred_z_cm"])] for r in rows])
+  gt = np.asarray([[float(r["gt_x_cm"]), float(r["gt_z_cm"])] for r in rows])
+  rms = lambda a: float(np.sqrt(np.mean(np.sum((a - a.mean(0)) ** 2, -1)))) if len(a) else float("nan")
+  return {"pred_cm": rms(pred), "gt_cm": rms(gt)}
+
+
+def _train_dist_end(path: str) -> Optional[float]:
+  """Mean training distance (cm, under modality dropout) of the last 5 logged training steps, or None."""
+  try:
+    with open(path) as fh:
+      rows = [json.loads(line) for line in fh if line.strip()]
+  except (OSError, ValueError):
+    return None
+  dist = [r["dist_cm"] for r in rows if r.get("kind") == "train" and "dist_cm" in r]
+  return float(np.mean(dist[-5:])) if dist else None
 
 
 def _read_errors(path: str, estimator: str) -> np.ndarray:
@@ -566,6 +591,30 @@ def _invocations(out: str) -> list:
       return [json.loads(line) for line in fh if line.strip()]
   except (OSError, ValueError):
     return []
+
+
+# What the reproduction found and what was changed because of it (issue 6). No numbers here: those above are
+# computed from the runs; the measurements behind each change are named where they can be rerun.
+FINDINGS = """## What we found and changed
+
+- **First attempt (cpu ViT image backbones, committed REPORT.md at 84ffe5a):** early fusion, CLN and the pose
+  token never left the initial plateau, and CondConv's camera-only and depth-only errors equalled a constant
+  prediction: the image backbones had learned nothing, so CondConv won only through the pretrained radar
+  backbone plus the pose. That compared undertrained baselines, not conditioning.
+- **Cause: the cpu-size image backbone, not the simulator.** The camera frames do locate the car: on one train
+  view, a quadratic fit of the red pixels' centroid gives the car's position to a few cm. But the 16x16-patch
+  ViT (cls token) and a plain MLP on the pixels stayed at the constant prediction for 300 steps even on that one
+  view, while a small strided CNN whose final map is flattened (so it keeps where the car is in the image)
+  fitted it within 200 steps. The cpu size now uses that CNN (`model.image_backbone=cnn`, `SmallCNN`).
+- **Image backbones are pretrained at cpu size.** The paper starts its camera/depth ResNets from ImageNet
+  weights, which this offline project cannot download; at cpu size the camera and depth backbones are instead
+  pretrained alone on one training view, exactly as the radar and audio backbones are (`pretrain.modalities`),
+  the same for every variant. The pretraining ablation removes all four.
+- **Speed fix that made the budget possible:** XLA's CPU backend runs a convolution's backward inside
+  `lax.cond` 15-20x slower than outside it, so convolutional encoders are no longer skipped for dropped
+  modalities (`model.skip_dropped_convs`, README Performance).
+- Baselines were never weakened: every variant shares the backbones, pretraining, steps and head start; the
+  late-fusion local mean range was widened earlier so that it can reach the car from every node."""
 
 
 def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[dict] = None) -> dict:
@@ -733,6 +782,25 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
     p = PAPER["pretraining"][name]
     add(f"| {LABELS[name]} | {_fmt((aggs.get(name) or {}).get('average'))} | {_fmt((aggs.get(scratch) or {}).get('average'))} | "
         f"{_pct(c.get('improvement_pct')) + ' better' if c.get('available') else 'n/a'} | {p[0]:.2f} | {p[1]:.2f} |")
+  add("")
+
+  # Learning check.
+  add("## Did every model learn?")
+  add("")
+  add("A model that has not left the initial plateau predicts about the same point for every frame: its "
+      "prediction spread on the test frames (RMS distance of its predictions from their mean) is far below the "
+      "ground truth's. Training distance: the last 5 logged training steps, under modality dropout.")
+  add("")
+  add("| run | training distance (cm) | test prediction spread (cm) | ground-truth spread (cm) | test view average (cm) |")
+  add("|---|---|---|---|---|")
+  for name, e in rows.items():
+    for r in e["runs"]:
+      sp = r.get("spread") or {}
+      td = r.get("train_dist_end")
+      add(f"| {r['name']} | {'' if td is None else f'{td:.1f}'} | {sp.get('pred_cm', float('nan')):.1f} | "
+          f"{sp.get('gt_cm', float('nan')):.1f} | {r['splits']['test']['average']:.2f} |")
+  add("")
+  add(FINDINGS)
   add("")
 
   # Motivation.

@@ -436,8 +436,9 @@ def merge_pretrained(target, pretrained, absent_ok=lambda key: False):
 
 
 def pretrain_backbones(config, workdir: str, train_split, mesh=None) -> dict:
-  """The paper's backbone pretraining: each transformer backbone (audio, radar) is trained alone (its
-  modality only, no conditioning) on the first `pretrain.frames` frames of training view `pretrain.view`.
+  """The paper's backbone pretraining: each backbone of `pretrain.modalities` (the paper: audio, radar) is
+  trained alone (its modality only, no conditioning) on the first `pretrain.frames` frames of training view
+  `pretrain.view`.
 
   The result is cached as `<cache>/<modality>-<key>.msgpack` (written atomically, by process 0), where
   `<cache>` is `pretrain.cache_dir` (default `<workdir>/pretrain`) and `<key>` a hash of everything the
@@ -451,7 +452,13 @@ def pretrain_backbones(config, workdir: str, train_split, mesh=None) -> dict:
   if len(idx) < config.train.batch_size:
     raise ValueError(f"pretrain: view {p.view} of the train split has {len(idx)} frames, fewer than the batch size")
   cache = p.cache_dir or os.path.join(workdir, "pretrain")
-  for modality in p.modalities:
+  shared = bool(p.cache_dir) and jax.process_count() == 1
+  # With a shared cache, backbones another process is pretraining come last (meanwhile this one pretrains
+  # the others), so two runs starting together split the work instead of one waiting for the other.
+  todo, deferred = list(p.modalities), []
+  while todo or deferred:
+    waiting = not todo  # only deferred ones left: wait for their holders now
+    modality = todo.pop(0) if todo else deferred.pop(0)
     cfg = ml_collections.ConfigDict(config.to_dict())
     cfg.model.conditioning = "none"
     cfg.data.modalities = (modality,)
@@ -461,8 +468,11 @@ def pretrain_backbones(config, workdir: str, train_split, mesh=None) -> dict:
     key = _pretrain_key(cfg, config.seed + 1000 + m_index, idx)
     path = os.path.join(cache, f"{modality}-{key}.msgpack")
     release = lambda: None
-    if not os.path.exists(path) and p.cache_dir and jax.process_count() == 1:
-      release = _claim_pretraining(path)
+    if not os.path.exists(path) and shared:
+      release = _claim_pretraining(path, wait=waiting)
+      if release is None:
+        deferred.append(modality)
+        continue
     if os.path.exists(path):
       with open(path, "rb") as fh:
         out[modality] = flax.serialization.msgpack_restore(fh.read())
@@ -485,10 +495,11 @@ def pretrain_backbones(config, workdir: str, train_split, mesh=None) -> dict:
   return out
 
 
-def _claim_pretraining(path: str, poll_s: float = 2.0) -> Callable[[], None]:
+def _claim_pretraining(path: str, poll_s: float = 2.0, wait: bool = True) -> Optional[Callable[[], None]]:
   """With a shared cache, in a single-process run: when another live process is already pretraining `path`
   (its `<path>.lock` holds that pid), waits until it has written `path` or died, instead of computing the same
-  backbone twice. Otherwise takes the lock. Returns the function that releases it (a no-op when not taken)."""
+  backbone twice (`wait` False: returns None at once). Otherwise takes the lock. Returns the function that
+  releases it (a no-op when not taken)."""
   lock = f"{path}.lock"
   os.makedirs(os.path.dirname(path), exist_ok=True)
   announced = False
@@ -516,6 +527,8 @@ def _claim_pretraining(path: str, poll_s: float = 2.0) -> Callable[[], None]:
         except OSError:
           pass
         continue
+      if not wait:
+        return None
       if not announced:
         log(f"pretrain: waiting for process {text}, which is pretraining {os.path.basename(path)}")
         announced = True

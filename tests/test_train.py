@@ -61,6 +61,7 @@ def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
   # pretrains its own.
   other = _config(tiny_root, num_steps=12, eval_every=6, log_every=3)
   other.pretrain.steps, other.pretrain.cache_dir, other.model.conditioning = 2, cfg.pretrain.cache_dir, "cln"
+  other.model.resnet_frozen_stages = 1  # the key covers the whole model config (conditioning aside)
   split = train.open_splits(other, tiny_root, ("train",))["train"]
   again = train.pretrain_backbones(other, str(tmp_path / "other"), split)
   assert sorted(os.listdir(cfg.pretrain.cache_dir)) == cached and not os.path.exists(tmp_path / "other")
