@@ -305,7 +305,8 @@ def dummy_inputs(config, batch_size: int = 1, dtype=jnp.float32):
 
 
 def init_variables(model: FlexLoc, rng: jax.Array, config, batch_size: int = 2):
-  """Initialises {'params', 'batch_stats'} from dummy inputs of the configured shapes.
+  """Initialises {'params', 'batch_stats'} (always both; batch_stats may be empty) from dummy inputs of the
+  configured shapes.
 
   Jitted: one XLA compilation is much cheaper than compiling each of the hundreds of eager init ops.
   The init program runs once, so it is compiled with XLA's backend optimisations off, which cuts its
@@ -315,7 +316,11 @@ def init_variables(model: FlexLoc, rng: jax.Array, config, batch_size: int = 2):
   inputs, pose, mask = dummy_inputs(config, batch_size)
 
   def init(rng, inputs, pose, mask):
-    return model.init({"params": rng, "dropout": rng}, inputs, pose, mask, train=False)
+    v = model.init({"params": rng, "dropout": rng}, inputs, pose, mask, train=False)
+    # Always both collections: a model with no BatchNorm anywhere (cpu-size CLN: the SmallCNNs' norms are
+    # conditional, the radar/audio ViTs use LayerNorm) has no 'batch_stats', but the train state (and so every
+    # checkpoint) holds an empty one, and a restore template must have the same structure.
+    return {"params": v["params"], "batch_stats": v.get("batch_stats", {})}
 
   if isinstance(rng, jax.core.Tracer):  # under jax.eval_shape / jit: trace the init, do not compile it
     return init(rng, inputs, pose, mask)

@@ -233,6 +233,31 @@ def _untrained_late_workdir(workdir, data):
   return cfg, model, variables
 
 
+def test_a_model_without_batch_stats_restores_from_its_train_state(tmp_path):
+  """CLN with SmallCNN image backbones has no BatchNorm at all; the trainer checkpoints its state with an empty
+  batch_stats, and bin/evaluate's restore template must have the same structure (it once lacked the key, and
+  every cpu CLN run failed to evaluate)."""
+  import jax
+  from flexloc_jax import checkpointing, models, train
+  cfg = config_lib.get_config("cln", "tiny")
+  cfg.model.image_backbone = "cnn"
+  model = models.build_model(cfg)
+  variables = models.init_variables(model, jax.random.key(0), cfg)
+  assert variables["batch_stats"] == {}
+  state = train.TrainState(np.int32(1), variables["params"], variables["batch_stats"], {})
+  workdir = str(tmp_path / "cln-cnn")
+  os.makedirs(workdir)
+  with open(os.path.join(workdir, "config.json"), "w") as fh:
+    fh.write(cfg.to_json())
+  ckpts = checkpointing.Checkpoints(workdir)
+  ckpts.save(1, state.model_variables(), {"step": np.int32(1)}, {}, {"step": 1}, best=True)
+  ckpts.close()
+  run = evaluate.load_run(workdir)
+  assert run.step == 1 and run.variables["batch_stats"] == {}
+  for x, y in zip(jax.tree.leaves(run.variables["params"]), jax.tree.leaves(variables["params"])):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_late_fusion_evaluates_with_its_kalman_filter(trained):
   """The late-fusion baseline goes through the same evaluation; its headline is the Kalman filter."""
   from flexloc_jax import train
