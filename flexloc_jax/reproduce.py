@@ -30,6 +30,7 @@ import datetime
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import threading
@@ -281,14 +282,58 @@ def _last_error(log_path: str) -> str:
   return (errors or lines or ["no output"])[-1][:300]
 
 
+class _Stop:
+  """A SIGTERM/SIGINT to bin/reproduce: it is forwarded to the running children (bin/train saves a checkpoint
+  and exits 0, bin/evaluate stops), no new run starts, and the invocation is still logged and reported."""
+
+  def __init__(self):
+    self.signal = None  # name of the signal received, or None
+    self.children = set()
+    self.lock = threading.Lock()
+
+  def handle(self, signum, frame) -> None:
+    name = signal.Signals(signum).name
+    with self.lock:
+      first = self.signal is None
+      self.signal = self.signal or name
+      children = list(self.children)
+    if first:
+      log(f"reproduce: {name} received; stopping the {len(children)} running child(ren) (they save a checkpoint), "
+          f"starting no new run; a second signal stops them at once")
+    for proc in children:
+      try:
+        proc.send_signal(signum)
+      except OSError:
+        pass
+
+
+STOP = _Stop()
+
+
 def _child(cmd: list, log_path: str, env: dict) -> tuple[int, float]:
-  """Runs `cmd` with stdout+stderr appended to `log_path`; (exit status, wall seconds)."""
+  """Runs `cmd` with stdout+stderr appended to `log_path`; (exit status, wall seconds). A child started after
+  a stop request is not started (exit status None)."""
   t0 = time.time()
   with open(log_path, "a") as fh:
-    fh.write(f"\n$ {shlex.join(cmd)}  # {datetime.datetime.now().isoformat(timespec='seconds')}\n")
-    fh.flush()
-    rc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL).returncode
+    with STOP.lock:
+      if STOP.signal:
+        return None, 0.0
+      fh.write(f"\n$ {shlex.join(cmd)}  # {datetime.datetime.now().isoformat(timespec='seconds')}\n")
+      fh.flush()
+      proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+      STOP.children.add(proc)
+    try:
+      rc = proc.wait()
+    finally:
+      with STOP.lock:
+        STOP.children.discard(proc)
   return rc, time.time() - t0
+
+
+def _interrupted(rec: dict, path: str, what: str) -> dict:
+  rec.update(status="interrupted", error=f"{what} stopped by {STOP.signal}; rerun the same command to resume")
+  _write_json(path, rec)
+  return rec | {"skipped": False}
 
 
 def execute(run: Run, env: dict) -> dict:
@@ -311,6 +356,8 @@ def execute(run: Run, env: dict) -> dict:
     _write_json(path, rec | {"status": "training"})
     rc, wall = _child(cmd, os.path.join(run.workdir, "train.log"), env)
     rec["train_wall_s"] += wall
+    if STOP.signal and not train_finished(run):
+      return _interrupted(rec, path, "bin/train")
     if rc != 0 or not train_finished(run):
       rec.update(status="failed", error=f"bin/train exit {rc}: {_last_error(os.path.join(run.workdir, 'train.log'))}")
       _write_json(path, rec)
@@ -323,6 +370,8 @@ def execute(run: Run, env: dict) -> dict:
     rec.setdefault("eval_commands", {})[split] = shlex.join(cmd)
     rc, wall = _child(cmd, os.path.join(run.workdir, f"evaluate-{split}.log"), env)
     rec["eval_wall_s"] += wall
+    if STOP.signal and not eval_finished(run, split):
+      return _interrupted(rec, path, f"bin/evaluate --split={split}")
     if rc != 0 or not eval_finished(run, split):
       rec.update(status="failed", error=f"bin/evaluate --split={split} exit {rc}: "
                                         f"{_last_error(os.path.join(run.workdir, f'evaluate-{split}.log'))}")
@@ -359,6 +408,7 @@ def _fmt_s(seconds: float) -> str:
 def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", data_root: Optional[str] = None) -> dict:
   """Executes the runs not yet finished, `jobs` at a time, printing progress; {run name: record}."""
   env = child_env(out, jobs)
+  STOP.signal = None
   todo = [r for r in runs if not run_finished(r)]
   results = {r.name: (_read_json(os.path.join(r.workdir, "reproduce.json")) or {}) | {"skipped": True}
              for r in runs if r not in todo}
@@ -375,6 +425,8 @@ def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", dat
 
   def one(i_run):
     i, run = i_run
+    if STOP.signal:
+      return run.name, {"status": "not run", "skipped": True}
     with lock:
       log(f"reproduce: [{i + 1}/{len(todo)}] {run.name}: start ({shlex.join(run.train_command()[2:])}), "
           f"elapsed {_fmt_s(time.time() - t0)}")
@@ -391,10 +443,16 @@ def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", dat
           f"eval {_fmt_s(rec.get('eval_wall_s', 0))}); elapsed {_fmt_s(elapsed)}, ETA {_fmt_s(eta)}")
     return run.name, rec
 
-  with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-    for name, rec in pool.map(one, enumerate(todo)):
-      results[name] = rec
-  return {"runs": results, "data_wall_s": data_wall}
+  main_thread = threading.current_thread() is threading.main_thread()
+  previous = {sig: signal.signal(sig, STOP.handle) for sig in (signal.SIGTERM, signal.SIGINT)} if main_thread else {}
+  try:
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+      for name, rec in pool.map(one, enumerate(todo)):
+        results[name] = rec
+  finally:
+    for sig, handler in previous.items():
+      signal.signal(sig, handler)
+  return {"runs": results, "data_wall_s": data_wall, "interrupted": STOP.signal}
 
 
 # ------------------------------------------------------------------------------------------ 4. report
@@ -901,15 +959,20 @@ def reproduce(out: str, size: str = "cpu", seeds: Optional[int] = None, quick: b
   outcome = {"runs": {}, "data_wall_s": 0.0}
   if not report_only:
     outcome = run_all(runs, out, jobs, size, data_root)
-  failed = sorted(n for n, r in outcome["runs"].items() if r.get("status") != "done")
+  failed = sorted(n for n, r in outcome["runs"].items() if r.get("status") not in ("done", "interrupted", "not run"))
+  interrupted = outcome.get("interrupted")
   executed = sorted(n for n, r in outcome["runs"].items() if not r.get("skipped"))
   entry = {"command": command or "bin/reproduce", "started": datetime.datetime.fromtimestamp(t0).isoformat(timespec="seconds"),
            "wall_s": time.time() - t0, "data_wall_s": outcome["data_wall_s"], "report_only": report_only,
-           "executed": executed, "failed": failed, "commit": git_commit()["commit"]}
+           "executed": executed, "failed": failed, "interrupted": interrupted, "commit": git_commit()["commit"]}
   if not report_only:
     with open(os.path.join(out, "reproduce-log.jsonl"), "a") as fh:
       fh.write(json.dumps(entry) + "\n")
   doc = write_report(out, runs, size, outcome["runs"])
   log(f"reproduce: report {os.path.join(out, 'REPORT.md')} ({len(doc['runs'])} of {len(runs)} runs finished"
       f"{', failed: ' + ', '.join(failed) if failed else ''}); wall {_fmt_s(time.time() - t0)}")
-  return {"executed": executed, "failed": failed, "report": os.path.join(out, "REPORT.md"), "doc": doc}
+  if interrupted:
+    log(f"interrupted: {interrupted} received: the running runs saved their checkpoints; rerun the same command to "
+        f"resume")
+  return {"executed": executed, "failed": failed, "interrupted": interrupted,
+          "report": os.path.join(out, "REPORT.md"), "doc": doc}

@@ -201,3 +201,35 @@ def test_reproduce_whole_plan_at_tiny_size_with_resume(tmp_path):
   assert more.returncode == 0, more.stderr[-3000:]
   assert "from step 2" in open(os.path.join(out, "runs", "early-seed0", "train.log")).read()
   assert json.load(open(os.path.join(out, "runs", "early-seed0", "results.json")))["steps"] == 3
+
+
+def test_a_signal_is_forwarded_to_the_children_and_no_new_child_starts(tmp_path):
+  """SIGTERM to bin/reproduce reaches the running bin/train children (they save a checkpoint and exit 0); after
+  it no new child starts. Fake children here: a process that records the signal it gets."""
+  import signal
+  import threading
+  import time
+  marker = tmp_path / "got"
+  child = [sys.executable, "-c",
+           "import signal, sys, time\n"
+           f"signal.signal(signal.SIGTERM, lambda s, f: (open({str(marker)!r}, 'w').write('TERM'), sys.exit(0)))\n"
+           "print('ready', flush=True)\n"
+           "time.sleep(60)\n"]
+  log_path = str(tmp_path / "child.log")
+  reproduce.STOP.signal = None
+  out = {}
+  worker = threading.Thread(target=lambda: out.update(r=reproduce._child(child, log_path, dict(os.environ))))
+  worker.start()
+  deadline = time.time() + 30
+  while "ready" not in (open(log_path).read() if os.path.exists(log_path) else "") and time.time() < deadline:
+    time.sleep(0.05)
+  try:
+    reproduce.STOP.handle(signal.SIGTERM, None)
+    worker.join(30)
+    assert not worker.is_alive()
+    assert out["r"][0] == 0 and marker.read_text() == "TERM"
+    # A child asked for after the stop request does not start.
+    assert reproduce._child([sys.executable, "-c", "raise SystemExit(3)"], log_path, dict(os.environ)) == (None, 0.0)
+    assert not reproduce.STOP.children
+  finally:
+    reproduce.STOP.signal = None
