@@ -671,6 +671,15 @@ FINDINGS = """## What we found and changed
 - **Speed fix that made the budget possible:** XLA's CPU backend runs a convolution's backward inside
   `lax.cond` 15-20x slower than outside it, so convolutional encoders are no longer skipped for dropped
   modalities (`model.skip_dropped_convs`, README Performance).
+- **Evaluation bug found by the second attempt:** a cpu CLN model has no BatchNorm anywhere (its SmallCNN norms
+  are conditional, the ViTs use LayerNorm); its checkpoints held an empty `batch_stats` that bin/evaluate's
+  restore template lacked, so every CLN run failed to evaluate. Fixed in `models.init_variables` (test in
+  tests/test_evaluate.py); the affected runs were re-evaluated, not retrained.
+- **Open: CLN learns more slowly than the other variants** (see "Did every model learn?"). It is not the
+  learning rate alone (the reference's 5e-5 left it on the plateau; it now trains at 5e-4 like the others).
+  A candidate cause to test next: the camera/depth backbones are pretrained with BatchNorm and then run under
+  conditional per-sample norms whose pretrained BatchNorm affines are dropped (the reference does the same
+  with its ImageNet ResNets under CLN), so CLN starts from mismatched image features.
 - Baselines were never weakened: every variant shares the backbones, pretraining, steps and head start; the
   late-fusion local mean range was widened earlier so that it can reach the car from every node."""
 
