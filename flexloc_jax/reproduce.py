@@ -835,8 +835,14 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
   # Pretraining.
   add("## Pretraining ablation")
   add("")
-  add("Audio and mmWave transformer backbones pretrained alone on one training view before the main training "
-      "(config.pretrain.enabled), against training from scratch. View-average error (cm), unseen test views.")
+  pre_mods = sorted({m for r in done_runs if (r["config"].get("pretrain") or {}).get("enabled")
+                      for m in (r["config"]["pretrain"].get("modalities") or ())},
+                     key=lambda m: ("camera", "depth", "audio", "radar").index(m) if m in ("camera", "depth", "audio", "radar") else 9)
+  names = {"radar": "mmWave"}
+  add(f"The {', '.join(names.get(m, m) for m in pre_mods) or 'configured'} backbones (config.pretrain.modalities of "
+      "the pretrained runs) each pretrained alone on one training view before the main training "
+      "(config.pretrain.enabled), against training from scratch. View-average error (cm), unseen test views. "
+      "The paper pretrains only the audio and mmWave backbones (its camera and depth ResNets start from ImageNet).")
   add("")
   add("| model | pretrained | from scratch | change from pretraining | paper pretrained | paper from scratch |")
   add("|---|---|---|---|---|---|")
