@@ -438,7 +438,8 @@ def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", dat
       done[0] += 1
       elapsed = time.time() - t0
       eta = elapsed / done[0] * (len(todo) - done[0])
-      what = ("done" if rec["status"] == "done" else f"FAILED: {rec.get('error')}")
+      what = {"done": "done", "interrupted": f"interrupted: {rec.get('error')}"}.get(rec["status"],
+                                                                                    f"FAILED: {rec.get('error')}")
       log(f"reproduce: [{done[0]}/{len(todo)} finished] {run.name}: {what} (train {_fmt_s(rec.get('train_wall_s', 0))}, "
           f"eval {_fmt_s(rec.get('eval_wall_s', 0))}); elapsed {_fmt_s(elapsed)}, ETA {_fmt_s(eta)}")
     return run.name, rec
