@@ -213,7 +213,7 @@ def test_a_signal_is_forwarded_to_the_children_and_no_new_child_starts(tmp_path)
   child = [sys.executable, "-c",
            "import signal, sys, time\n"
            f"signal.signal(signal.SIGTERM, lambda s, f: (open({str(marker)!r}, 'w').write('TERM'), sys.exit(0)))\n"
-           "print('ready', flush=True)\n"
+           "print('child' + '-ready', flush=True)\n"  # spelt apart: the logged command line must not match
            "time.sleep(60)\n"]
   log_path = str(tmp_path / "child.log")
   reproduce.STOP.signal = None
@@ -221,7 +221,7 @@ def test_a_signal_is_forwarded_to_the_children_and_no_new_child_starts(tmp_path)
   worker = threading.Thread(target=lambda: out.update(r=reproduce._child(child, log_path, dict(os.environ))))
   worker.start()
   deadline = time.time() + 30
-  while "ready" not in (open(log_path).read() if os.path.exists(log_path) else "") and time.time() < deadline:
+  while "child-ready" not in (open(log_path).read() if os.path.exists(log_path) else "") and time.time() < deadline:
     time.sleep(0.05)
   try:
     reproduce.STOP.handle(signal.SIGTERM, None)
