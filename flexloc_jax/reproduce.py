@@ -698,6 +698,9 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
   invocations = [i for i in _invocations(out) if not i.get("report_only")]
   last = invocations[-1] if invocations else None
   commit = git_commit()
+  # The report's own outputs (this directory) being rewritten is not a change to the code that made them.
+  rel = os.path.relpath(out, ROOT)
+  commit["dirty"] = [d for d in commit["dirty"] if rel.startswith("..") or not (d + "/").startswith(rel.rstrip("/") + "/")]
   done_runs = [r for e in rows.values() for r in e["runs"]]
   missing = [m for e in rows.values() for m in e["missing"]]
 
