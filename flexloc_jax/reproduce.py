@@ -242,11 +242,21 @@ def train_finished(run: Run) -> bool:
 
 
 def eval_finished(run: Run, split: str) -> bool:
-  """eval-<split>/report.json present and newer than results.json."""
+  """eval-<split>/report.json present and made from the run's final best checkpoint: its evaluated step is
+  results.json's best_step (file times decide only for records without those fields; a git checkout does not
+  keep file times, and results/runs' small outputs are committed)."""
   report = os.path.join(run.eval_dir(split), "report.json")
   results = os.path.join(run.workdir, "results.json")
-  return (os.path.isfile(report) and os.path.isfile(results) and _read_json(report) is not None
-          and os.path.getmtime(report) >= os.path.getmtime(results))
+  doc, res = _read_json(report), _read_json(results)
+  if not (doc and res):
+    return False
+  try:
+    evaluated = doc["runs"][0]
+    if evaluated.get("checkpoint") == "best" and res.get("best_step") is not None:
+      return int(evaluated["step"]) == int(res["best_step"])
+  except (KeyError, IndexError, TypeError, ValueError):
+    pass
+  return os.path.getmtime(report) >= os.path.getmtime(results)
 
 
 def run_finished(run: Run) -> bool:
