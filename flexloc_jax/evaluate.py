@@ -45,6 +45,7 @@ import numpy as np
 
 from flexloc_jax import checkpointing, kalman, models
 from flexloc_jax import config as config_lib
+from flexloc_jax import data as data_lib
 
 SPLITS = ("train", "val", "test")
 # Also evaluable: "heldout", the train-split frames a run held out (config.data.train_views / train_fraction).
@@ -57,7 +58,7 @@ COVERAGE_DEFINITION = (
     f"of a 1-D normal), i.e. Mahalanobis^2 <= chi^2_2 quantile -2 ln(1 - p) = {COVERAGE_CHI2[0]:.4f} / "
     f"{COVERAGE_CHI2[1]:.4f}; a calibrated model gives {100 * COVERAGE_P[0]:.2f}% / {100 * COVERAGE_P[1]:.2f}%")
 STATS = ("mean_cm", "std_cm", "median_cm", "p90_cm", "nll", "coverage_1sigma", "coverage_2sigma")
-MODALITY_LABELS = {"camera": "camera", "depth": "depth", "audio": "audio", "radar": "mmWave"}
+MODALITY_LABELS = data_lib.MODALITY_LABELS
 
 
 def log(msg: str) -> None:

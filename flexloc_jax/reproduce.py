@@ -39,6 +39,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from flexloc_jax import data as data_lib
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIZES = ("tiny", "cpu", "paper")
 SERIAL_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -709,8 +711,8 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
   last = invocations[-1] if invocations else None
   commit = git_commit()
   # The report's own outputs (this directory) being rewritten is not a change to the code that made them.
-  rel = os.path.relpath(out, ROOT)
-  commit["dirty"] = [d for d in commit["dirty"] if rel.startswith("..") or not (d + "/").startswith(rel.rstrip("/") + "/")]
+  inside = os.path.relpath(out, ROOT) + "/"
+  commit["dirty"] = [d for d in commit["dirty"] if not d.startswith(inside)]
   done_runs = [r for e in rows.values() for r in e["runs"]]
   missing = [m for e in rows.values() for m in e["missing"]]
 
@@ -849,11 +851,9 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
   # Pretraining.
   add("## Pretraining ablation")
   add("")
-  pre_mods = sorted({m for r in done_runs if (r["config"].get("pretrain") or {}).get("enabled")
-                      for m in (r["config"]["pretrain"].get("modalities") or ())},
-                     key=lambda m: ("camera", "depth", "audio", "radar").index(m) if m in ("camera", "depth", "audio", "radar") else 9)
-  names = {"radar": "mmWave"}
-  add(f"The {', '.join(names.get(m, m) for m in pre_mods) or 'configured'} backbones (config.pretrain.modalities of "
+  pretrained = {m for r in done_runs if (r["config"].get("pretrain") or {}).get("enabled")
+                for m in r["config"]["pretrain"].get("modalities") or ()}
+  add(f"The {', '.join(data_lib.MODALITY_LABELS[m] for m in data_lib.MODALITIES if m in pretrained) or 'configured'} backbones (config.pretrain.modalities of "
       "the pretrained runs) each pretrained alone on one training view before the main training "
       "(config.pretrain.enabled), against training from scratch. View-average error (cm), unseen test views. "
       "The paper pretrains only the audio and mmWave backbones (its camera and depth ResNets start from ImageNet).")

@@ -17,3 +17,4 @@ The batch contract between the pipeline and the model (host numpy; B batch, N no
 """
 
 MODALITIES = ("camera", "depth", "audio", "radar")
+MODALITY_LABELS = {"camera": "camera", "depth": "depth", "audio": "audio", "radar": "mmWave"}  # the paper's names
