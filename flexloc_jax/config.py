@@ -64,6 +64,11 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.image_backbone = "cnn" if size == "cpu" else "resnet18"  # resnet18 | cnn (SmallCNN) | vit (ImageViT)
   m.cnn_widths = (16, 32, 64, 64)    # SmallCNN: channels of its 3x3 stride-2 convs (cpu camera 64x112 -> 4x7).
   m.cnn_features = 128               # SmallCNN: output feature width (dense layer over the flattened map).
+  # SmallCNN norm: batch | layer (per-sample LN over H, W, C, no affine). Under CLN the pose's scalar pair
+  # modulates it: 'batch' is a conditional BatchNorm, the early model's backbone at the (0, 0) pair, with the
+  # same pretrained weights; 'layer' is the reference's ResNet form, ConditionalLN((1,1,1)) (issue 6: at cpu
+  # size it left CLN on the plateau, and the SmallCNN pretrained alone learns far slower with it).
+  m.cnn_norm = "batch"
   m.image_patch = (16, 16)           # ImageViT patch (H, W): cpu camera 64x112 -> 28 tokens, depth 48x64 -> 12.
   m.image_vit_embed_norm = True      # ImageViT: LayerNorm on each embedded patch token.
   m.image_vit_out_norm = True        # ImageViT: BatchNorm on the output feature (see nn/backbones.py ImageViT).

@@ -38,6 +38,7 @@ from flexloc_jax.nn.transformer import Attention, TransformerEncoder
 CONDITIONINGS = ("none", "condconv", "cln", "condconv+cln", "pose_token", "cross_attention")
 IMAGE_MODALITIES = ("camera", "depth")
 IMAGE_BACKBONES = ("resnet18", "cnn", "vit")
+CNN_NORMS = ("batch", "layer")
 COND_PREFIX = "cond_"  # Every pose network's module name starts with this (counted as conditioning params).
 
 
@@ -49,6 +50,7 @@ class ModelSpec:
   image_backbone: str = "resnet18"   # camera/depth backbone: 'resnet18', 'cnn' (SmallCNN) or 'vit' (ImageViT)
   cnn_widths: Sequence[int] = (16, 32, 64, 64)
   cnn_features: int = 128
+  cnn_norm: str = "batch"            # SmallCNN's norm, which CLN modulates: 'batch' or 'layer' (SmallCNN)
   image_patch: Sequence[int] = (16, 16)
   image_vit_embed_norm: bool = True
   image_vit_out_norm: bool = True
@@ -129,6 +131,8 @@ class ModelSpec:
       raise ValueError(f"config.data.modalities: unknown {sorted(unknown)}; expected camera/depth/audio/radar")
     if m.image_backbone not in IMAGE_BACKBONES:
       raise ValueError(f"config.model.image_backbone: {m.image_backbone!r}; expected one of {IMAGE_BACKBONES}")
+    if m.cnn_norm not in CNN_NORMS:
+      raise ValueError(f"config.model.cnn_norm: {m.cnn_norm!r}; expected one of {CNN_NORMS}")
     d = config.data
     if m.image_backbone == "vit":
       for name, hw in (("camera_hw", d.camera_hw), ("depth_hw", d.depth_hw)):
@@ -144,7 +148,7 @@ class ModelSpec:
                              m.dropout, 0.0, pos_len=0)
     return cls(conditioning=m.conditioning, modalities=tuple(config.data.modalities),
                image_backbone=m.image_backbone, image_patch=tuple(m.image_patch),
-               cnn_widths=tuple(m.cnn_widths), cnn_features=int(m.cnn_features),
+               cnn_widths=tuple(m.cnn_widths), cnn_features=int(m.cnn_features), cnn_norm=m.cnn_norm,
                image_vit_embed_norm=bool(m.image_vit_embed_norm), image_vit_out_norm=bool(m.image_vit_out_norm),
                camera_hw=tuple(d.camera_hw),
                depth_hw=tuple(d.depth_hw), radar_hw=tuple(d.radar_hw), skip_dropped=bool(m.skip_dropped),
@@ -181,7 +185,7 @@ def make_backbone(spec: ModelSpec, modality: str) -> nn.Module:
       return ImageViT(dataclasses.replace(spec.vit, pos_len=_tokens(hw, spec.image_patch) + 1), spec.image_patch,
                       embed_norm=spec.image_vit_embed_norm, out_norm=spec.image_vit_out_norm, name=name)
     if spec.image_backbone == "cnn":
-      return SmallCNN(spec.cnn_widths, spec.cnn_features, name=name)
+      return SmallCNN(spec.cnn_widths, spec.cnn_features, spec.cnn_norm, name=name)
     return ResNet18(spec.resnet_width, name=name)
   if modality == "radar":
     # pos_len = patches + 1: 65 at the reference's 256x16 map and 16x4 patches.

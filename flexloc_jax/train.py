@@ -789,8 +789,9 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, stop) -
       for modality, backbone in pre.items():
         # Leaf by leaf: the model's backbone may hold more than the pretrained one (the cross_attention
         # variant's cond_xattn_* layers inside the encoder), which keep their initial values.
-        # Under CLN the image backbones' BatchNorms are conditional norms with no parameters of their own, so
-        # the pretrained BatchNorm affines have nowhere to go (as ImageNet BatchNorm weights under CLN).
+        # Under CLN the ResNet's block norms are conditional layer norms with no parameters of their own, so
+        # pretrained BatchNorm affines have nowhere to go there (as ImageNet BatchNorm weights under CLN).
+        # SmallCNN is pretrained with its own norm (model.cnn_norm), so all of its weights load.
         norm_ok = (lambda key: key.startswith("bn")) if model.spec.cln and modality in models.IMAGE_MODALITIES \
             else (lambda key: False)
         params[f"{modality}_backbone"] = merge_pretrained(params[f"{modality}_backbone"], backbone, norm_ok)

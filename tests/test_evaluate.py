@@ -234,13 +234,13 @@ def _untrained_late_workdir(workdir, data):
 
 
 def test_a_model_without_batch_stats_restores_from_its_train_state(tmp_path):
-  """CLN with SmallCNN image backbones has no BatchNorm at all; the trainer checkpoints its state with an empty
-  batch_stats, and bin/evaluate's restore template must have the same structure (it once lacked the key, and
-  every cpu CLN run failed to evaluate)."""
+  """CLN with layer-norm SmallCNN image backbones has no BatchNorm at all; the trainer checkpoints its state
+  with an empty batch_stats, and bin/evaluate's restore template must have the same structure (it once lacked
+  the key, and every cpu CLN run failed to evaluate)."""
   import jax
   from flexloc_jax import checkpointing, models, train
   cfg = config_lib.get_config("cln", "tiny")
-  cfg.model.image_backbone = "cnn"
+  cfg.model.image_backbone, cfg.model.cnn_norm = "cnn", "layer"
   model = models.build_model(cfg)
   variables = models.init_variables(model, jax.random.key(0), cfg)
   assert variables["batch_stats"] == {}

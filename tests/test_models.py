@@ -273,18 +273,21 @@ def _np_conv3x3_s2(x, w):
 
 
 @pytest.mark.parametrize("conditioned", [False, True])
-def test_small_cnn_matches_numpy(conditioned):
-  """SmallCNN (the cpu image backbone) against a numpy loop: 3x3 stride-2 convs, train-mode BatchNorm (batch
-  statistics, biased variance, eps 1e-5) or the per-sample conditional norm, ReLU, flatten, dense, ReLU."""
+@pytest.mark.parametrize("norm", ["batch", "layer"])
+def test_small_cnn_matches_numpy(norm, conditioned):
+  """SmallCNN (the cpu image backbone) against a numpy loop: 3x3 stride-2 convs, then train-mode BatchNorm
+  (batch statistics, biased variance, eps 1e-5, per-channel affine) or the per-sample layer norm over H, W, C,
+  then (conditioned) each sample's scalar pair (1 + dgamma) x + dbeta, ReLU; flatten, dense, ReLU."""
   from flexloc_jax.nn.backbones import SmallCNN
   rng = np.random.default_rng(0)
   x = rng.normal(size=(3, 16, 24, 3)).astype(np.float32)
   widths = (4, 6)
   cln = rng.normal(size=(3, len(widths), 2)).astype(np.float32) * 0.5 if conditioned else None
-  mdl = SmallCNN(widths, 5)
+  mdl = SmallCNN(widths, 5, norm)
   variables = mdl.init(jax.random.key(0), x, train=False, cln=cln)
   p = jax.tree.map(np.asarray, variables["params"])
-  if not conditioned:  # non-trivial BatchNorm affine
+  assert ("bn1" in p) == (norm == "batch")
+  if norm == "batch":  # non-trivial BatchNorm affine
     p = {**p, **{f"bn{i + 1}": {"scale": rng.uniform(0.5, 1.5, w).astype(np.float32),
                                   "bias": rng.normal(size=w).astype(np.float32)} for i, w in enumerate(widths)}}
   out, _ = mdl.apply({"params": p, "batch_stats": variables.get("batch_stats", {})}, x, train=True, cln=cln,
@@ -292,13 +295,15 @@ def test_small_cnn_matches_numpy(conditioned):
   y = x.astype(np.float64)
   for i in range(len(widths)):
     y = _np_conv3x3_s2(y, p[f"conv{i + 1}"]["kernel"])
-    if conditioned:
+    if norm == "layer":
       mu = y.mean(axis=(1, 2, 3), keepdims=True)
       var = y.var(axis=(1, 2, 3), keepdims=True)
-      y = (y - mu) / np.sqrt(var + 1e-5) * (1 + cln[:, i, 0, None, None, None]) + cln[:, i, 1, None, None, None]
+      y = (y - mu) / np.sqrt(var + 1e-5)
     else:
       mu, var = y.mean(axis=(0, 1, 2)), y.var(axis=(0, 1, 2))
       y = (y - mu) / np.sqrt(var + 1e-5) * p[f"bn{i + 1}"]["scale"] + p[f"bn{i + 1}"]["bias"]
+    if conditioned:
+      y = y * (1 + cln[:, i, 0, None, None, None]) + cln[:, i, 1, None, None, None]
     y = np.maximum(y, 0)
   y = y.reshape(3, -1) @ p["fc"]["kernel"] + p["fc"]["bias"]
   np.testing.assert_allclose(np.asarray(out), np.maximum(y, 0), rtol=1e-4, atol=1e-4)

@@ -92,6 +92,26 @@ def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
   assert not np.array_equal(init["params"]["radar_backbone"]["vit"]["pos"], again["radar"]["vit"]["pos"])
 
 
+@pytest.mark.parametrize("cnn_norm", ["batch", "layer"])
+def test_small_cnn_pretraining_loads_whole_into_a_cln_model(tiny_root, tmp_path, cnn_norm):
+  """SmallCNN is pretrained with its own norm (model.cnn_norm), the same for every variant (one cache entry),
+  and every pretrained weight, BatchNorm affines included, has its place in the CLN model."""
+  cache = str(tmp_path / "cache")
+  pre = {}
+  for cond in ("none", "cln"):
+    cfg = _config(tiny_root)
+    cfg.model.conditioning, cfg.model.image_backbone, cfg.model.cnn_norm = cond, "cnn", cnn_norm
+    cfg.pretrain.modalities, cfg.pretrain.steps, cfg.pretrain.cache_dir = ("camera",), 2, cache
+    split = train.open_splits(cfg, tiny_root, ("train",))["train"]
+    pre[cond] = train.pretrain_backbones(cfg, str(tmp_path / cond), split)["camera"]
+  assert len(os.listdir(cache)) == 1
+  assert ("bn1" in pre["cln"]) == (cnn_norm == "batch")
+  model = models.build_model(cfg)
+  params = models.init_variables(model, jax.random.key(0), cfg)["params"]
+  merged = train.merge_pretrained(params["camera_backbone"], pre["cln"])  # no absent_ok: every leaf has a place
+  np.testing.assert_array_equal(merged["conv1"]["kernel"], pre["none"]["conv1"]["kernel"])
+
+
 def test_resume_is_exact(tiny_root, tmp_path):
   k = 3
   straight = str(tmp_path / "straight")

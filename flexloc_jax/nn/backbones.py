@@ -17,7 +17,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from flexloc_jax.nn.conditional import cond_norm
+from flexloc_jax.nn.conditional import cond_affine, cond_norm
 from flexloc_jax.nn.layers import BatchNorm, Linear, layer_norm
 from flexloc_jax.nn.transformer import TransformerEncoder
 
@@ -86,20 +86,28 @@ class SmallCNN(nn.Module):
   Unlike ResNet-18's global average pooling, the flatten keeps where in the image each activation is, which is
   what localization needs: at cpu size the car is a few pixels, and a pooled backbone has to recover its image
   position from padding effects (the ResNet and cls-token ViT stayed on the input-independent plateau for
-  hundreds of steps). With `cln` (B, len(widths), 2) each conv's BatchNorm becomes a conditional norm, as the
-  ResNet's block norms. `sample_weight` (B,) keeps masked rows out of the BatchNorm statistics.
+  hundreds of steps). Each conv's norm is `norm`: "batch" (BatchNorm; `sample_weight` (B,) keeps masked rows
+  out of its statistics) or "layer" (per-sample LayerNorm over H, W, C without affine, the reference's
+  ConditionalLN((1,1,1)) form). With `cln` (B, len(widths), 2) the pose's scalar pair of each layer scales and
+  shifts that norm's output per sample, `(1 + dgamma) * norm(x) + dbeta`: with "batch" a conditional
+  BatchNorm, which at the (0, 0) pair is exactly the unconditioned backbone (see ModelSpec.cnn_norm).
   """
   widths: Sequence[int] = (16, 32, 64, 64)
   features: int = 128
+  norm: str = "batch"
 
   @nn.compact
   def __call__(self, x, *, train: bool, cln: Optional[jax.Array] = None, sample_weight=None):
     for i, w in enumerate(self.widths):
       x = _conv(w, 3, 2, f"conv{i + 1}")(x)
-      if cln is not None:
-        x = cond_norm(x, cln[:, i], num_axes=3)
-      else:
+      if self.norm == "batch":
         x = BatchNorm(name=f"bn{i + 1}")(x, train, sample_weight)
+      elif self.norm == "layer":
+        x = layer_norm(x, num_axes=3)
+      else:
+        raise ValueError(f"SmallCNN: norm {self.norm!r}; expected 'batch' or 'layer'")
+      if cln is not None:
+        x = cond_affine(x, cln[:, i])
       x = nn.relu(x)
     x = x.reshape(x.shape[0], -1)
     return nn.relu(Linear(self.features, name="fc")(x))

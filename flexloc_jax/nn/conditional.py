@@ -91,6 +91,15 @@ class PoseExpand(nn.Module):
     return out.reshape(pose.shape[:-1] + (self.num_layers, 2))  # (B, L, 2): last axis (dgamma, dbeta)
 
 
+def cond_affine(x: jax.Array, gamma_beta: jax.Array) -> jax.Array:
+  """`(1 + dgamma) * x + dbeta` with ONE (dgamma, dbeta) scalar pair per sample (gamma_beta (B, 2)),
+  broadcast over every other axis of x (B, ...): the conditional part of a conditional norm."""
+  if gamma_beta.shape != (x.shape[0], 2):
+    raise ValueError(f"conditional norm: gamma_beta must be (B, 2) = ({x.shape[0]}, 2), got {gamma_beta.shape}")
+  bshape = (x.shape[0],) + (1,) * (x.ndim - 1)
+  return x * (1.0 + gamma_beta[:, 0].reshape(bshape)) + gamma_beta[:, 1].reshape(bshape)
+
+
 def cond_norm(x: jax.Array, gamma_beta: jax.Array, num_axes: int, eps: float = LN_EPS) -> jax.Array:
   """Conditional normalisation: normalise each sample over the trailing `num_axes` axes, then
   `y = (1 + dgamma) * x_hat + dbeta` with ONE scalar pair per sample.
@@ -102,9 +111,4 @@ def cond_norm(x: jax.Array, gamma_beta: jax.Array, num_axes: int, eps: float = L
     x: (B, ...) activations.
     gamma_beta: (B, 2) the (dgamma, dbeta) pair of this layer for each sample.
   """
-  if gamma_beta.shape != (x.shape[0], 2):
-    raise ValueError(f"cond_norm: gamma_beta must be (B, 2) = ({x.shape[0]}, 2), got {gamma_beta.shape}")
-  bshape = (x.shape[0],) + (1,) * (x.ndim - 1)
-  gamma = 1.0 + gamma_beta[:, 0].reshape(bshape)
-  beta = gamma_beta[:, 1].reshape(bshape)
-  return layer_norm(x, num_axes, eps) * gamma + beta
+  return cond_affine(layer_norm(x, num_axes, eps), gamma_beta)
