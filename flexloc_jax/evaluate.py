@@ -229,17 +229,34 @@ def make_eval_fn(model):
   return jax.jit(eval_fn)
 
 
-def predict(run: Run, split, subsets, batch_size: int) -> tuple[dict, dict]:
-  """One pass over `split` in frame order -> (frames: host arrays of the split's rows, {subset: outputs})."""
+POSES = ("true", "rolled")
+POSE_KEYS = ("pose7", "node_rot", "node_pos")  # (B, N, ...): every pose the model and its fusion are given
+
+
+def roll_poses(batch: dict) -> dict:
+  """The batch with every node given the next node's pose (node i <- node (i + 1) mod N): wrong poses of
+  the same scene, to measure how much a model relies on the pose (`--pose=rolled`). The sensor data, the
+  targets and the recorded poses of the outputs stay true."""
+  n = batch["pose7"].shape[1]
+  if n < 2:
+    raise ValueError(f"--pose=rolled: the split has {n} node per frame; rolling the poses needs at least 2")
+  return {**batch, **{k: np.roll(batch[k], -1, axis=1) for k in POSE_KEYS}}
+
+
+def predict(run: Run, split, subsets, batch_size: int, pose: str = "true") -> tuple[dict, dict]:
+  """One pass over `split` in frame order -> (frames: host arrays of the split's rows, {subset: outputs}).
+  `pose`: "true", or "rolled" (`roll_poses`) for the model's inputs."""
   from flexloc_jax import train
   from flexloc_jax.data import pipeline
+  if pose not in POSES:
+    raise ValueError(f"--pose={pose}: expected one of {', '.join(POSES)}")
   eval_fn = make_eval_fn(run.model)
   frames = {k: [] for k in ("target", "view", "frame", "timestamp", "modality_mask", "node_rot", "node_pos")}
   outs = {name: {} for name, _ in subsets}
   keeps = [(name, jax.numpy.asarray(keep)) for name, keep in subsets]
   for batch in pipeline.BatchIterator(split, batch_size, shuffle=False, drop_remainder=False):
     valid = batch["valid"]
-    device_batch = train.to_device(batch)
+    device_batch = train.to_device(roll_poses(batch) if pose == "rolled" else batch)
     for name, keep in keeps:
       for k, v in jax.device_get(eval_fn(run.variables, device_batch, keep)).items():
         outs[name].setdefault(k, []).append(np.asarray(v)[valid])
@@ -461,6 +478,10 @@ def _markdown(doc: dict) -> str:
   lines.append("")
   lines.append(f"Data: `{doc['data_root']}`. Headline estimator: **{doc['headline']}** "
                f"({doc['estimators'][doc['headline']]}).")
+  if doc.get("pose") == "rolled":
+    lines.append("")
+    lines.append("**Poses rolled** (`--pose=rolled`): every node was given the next node's pose, so these errors "
+                 "measure how much the model relies on the pose, not how well it localizes.")
   lines.append("")
   lines.append("| run | seed | checkpoint | step | val mean (cm) |")
   lines.append("|---|---|---|---|---|")
@@ -559,10 +580,13 @@ def open_eval_split(config, split: str, data_root: Optional[str] = None):
 def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str = "test", smooth: bool = False,
              data_root: Optional[str] = None, std_acc: float = kalman.DEFAULT_STD_ACC_CM_S2,
              trajectory_view: Optional[str] = None, batch_size: Optional[int] = None,
-             with_summary: bool = True) -> dict:
-  """Evaluates the workdirs (seeds of one variant) on `split`; writes the outputs; returns report.json's dict."""
+             with_summary: bool = True, pose: str = "true") -> dict:
+  """Evaluates the workdirs (seeds of one variant) on `split`; writes the outputs; returns report.json's dict.
+  `pose="rolled"` gives each node the next node's pose (`roll_poses`): how much the model relies on it."""
   if not workdirs:
     raise ValueError("--workdir: give at least one workdir")
+  if pose not in POSES:
+    raise ValueError(f"--pose={pose}: expected one of {', '.join(POSES)}")
   if split not in EVAL_SPLITS:
     raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(EVAL_SPLITS)}")
   # 1. Runs.
@@ -587,8 +611,8 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   subset_no_input = {}
   for run in runs:
     log(f"evaluate: {run.workdir} (step {run.step}) on {split}: {len(split_data)} frames, "
-        f"{len(subsets)} modality subsets")
-    frames, outs = predict(run, split_data, subsets, bs)
+        f"{len(subsets)} modality subsets" + (", poses rolled" if pose == "rolled" else ""))
+    frames, outs = predict(run, split_data, subsets, bs, pose)
     stats = {}
     for name, _ in subsets:
       est = estimates(run, frames, outs[name], smooth, std_acc)
@@ -620,6 +644,7 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   headline = "kalman" if runs[0].late else "frame"
   doc = {
       "split": split,
+      "pose": pose,
       "data_root": os.path.dirname(split_data.meta["split_dir"]),
       "variant": {"conditioning": config.model.conditioning, "size": config.size},
       "modalities": list(modalities),

@@ -691,15 +691,17 @@ FINDINGS = """## What we found and changed
 - **CLN's slow learning (second attempt, REPORT.md at 42a3308), cause found and fixed:** the cpu SmallCNN
   under CLN had every BatchNorm replaced by the reference's parameterless ConditionalLN((1,1,1)) (a per-sample
   layer norm over H, W, C scaled and shifted by the pose's scalar pair), and its BatchNorm-pretrained convs were
-  loaded with their affines dropped. CLN then scored 99.0 and 119.8 cm (2 seeds, the second on the plateau)
-  against early's 114.5. That layer norm is the problem by itself: the camera SmallCNN pretrained alone on one
-  view for 200 steps reaches 7.6 / 9.7 cm (seeds 0 / 1) with BatchNorm but 32.9 / 129.8 cm with it (the
-  `pretrain/camera` line of `bin/train --config=configs/cln.py:cpu --config.model.cnn_norm=layer
-  --config.seed=S --config.pretrain.steps=200`). Now the pose's pair modulates the SmallCNN's BatchNorm
-  (a conditional BatchNorm, `model.cnn_norm=batch`): at the (0, 0) pair it is exactly early fusion's
-  backbone with the same pretrained weights, so CLN against early measures the conditioning alone. The
-  reference's form stays available (`model.cnn_norm=layer`) and is what the ResNet's block norms do at paper
-  size. The CLN and CondConv+CLN runs were retrained with the fix.
+  loaded with their affines dropped; one of its two seeds never left the plateau. That layer norm is the
+  problem by itself: pretrained alone on one view, the camera SmallCNN with it is still at or near the
+  constant prediction after 200 steps, where with BatchNorm it has fitted the view (compare the
+  `pretrain/camera step 200/200` line of `bin/train --config=configs/cln.py:cpu --config.model.cnn_norm=layer`
+  with that of any run here). Now the pose's pair modulates the SmallCNN's BatchNorm (a conditional
+  BatchNorm, `model.cnn_norm=batch`): at the (0, 0) pair it is exactly early fusion's backbone with the same
+  pretrained weights, so CLN against early measures the conditioning alone. The reference's form stays
+  available (`model.cnn_norm=layer`) and is what the ResNet's block norms do at paper size. The CLN and
+  CondConv+CLN runs were retrained with the fix.
+- **How much each model relies on the pose:** `bin/evaluate --pose=rolled` gives every node the next node's
+  pose; an unconditioned model's predictions do not change, a model that uses the pose gets worse.
 - Baselines were never weakened: every variant shares the backbones, pretraining, steps and head start; the
   late-fusion local mean range was widened earlier so that it can reach the car from every node."""
 

@@ -305,3 +305,36 @@ def test_late_fusion_trains_and_evaluates(tiny_data):
   assert doc["runs"][0]["estimators"]["kalman"]["view_average_cm"] == pytest.approx(
       np.mean(list(results["test_kalman_per_view"].values())), rel=1e-4)
   assert cv2.imread(os.path.join(out, "trajectory.png")) is not None
+
+
+def test_rolled_poses_change_only_what_the_pose_conditions(tiny_data):
+  """--pose=rolled gives node i the pose of node i+1 (numpy roll over the node axis) and nothing else; the
+  unconditioned model's outputs are bit-identical under it, a pose-conditioned model's are not."""
+  import jax
+  from flexloc_jax import models, train
+  _, data = tiny_data
+  cfg = config_lib.get_config("condconv", "tiny")
+  cfg.data.root = data
+  split = evaluate.open_eval_split(cfg, "test")
+  batch = split.get(np.arange(8))
+  rolled = evaluate.roll_poses(batch)
+  n = batch["pose7"].shape[1]
+  assert n == 3
+  for k in evaluate.POSE_KEYS:
+    for i in range(n):
+      np.testing.assert_array_equal(rolled[k][:, i], batch[k][:, (i + 1) % n])
+  for k in set(batch) - set(evaluate.POSE_KEYS):
+    np.testing.assert_array_equal(rolled[k], batch[k])
+  with pytest.raises(ValueError, match="at least 2"):
+    evaluate.roll_poses({k: v[:, :1] for k, v in batch.items() if k in evaluate.POSE_KEYS})
+  keep = np.ones(4, bool)
+  for cond, same in (("none", True), ("condconv", False)):
+    cfg.model.conditioning = cond
+    model = models.build_model(cfg)
+    variables = models.init_variables(model, jax.random.key(0), cfg)
+    fn = evaluate.make_eval_fn(model)
+    a = fn(variables, train.to_device(batch), keep)["mean"]
+    b = fn(variables, train.to_device(rolled), keep)["mean"]
+    assert np.array_equal(np.asarray(a), np.asarray(b)) == same, cond
+  with pytest.raises(ValueError, match="--pose=wrong"):
+    evaluate.evaluate([data], pose="wrong")
