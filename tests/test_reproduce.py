@@ -62,10 +62,14 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   full = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False)
   names = {r.row.name for r in full}
   assert {"early", "condconv", "cln", "both", "late", "pose_token", "cross_attention", "condconv-nodropout",
-          "condconv-nopretrain", "cln-nopretrain", "early-1view"} == names
+          "condconv-nopretrain", "cln-nopretrain", "early-1view", "early-3x", "cln-3x"} == names
   per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN}
   assert len(full) == sum(per_row.values()) and per_row["condconv"] == 3 and per_row["early-1view"] == 1
-  assert all(r.steps == reproduce.STEPS["cpu"]["full"][0] for r in full)
+  plan_steps, plan_pre = reproduce.STEPS["cpu"]["full"]
+  assert all(r.steps == plan_steps * (3 if r.row.name.endswith("-3x") else 1) for r in full)
+  assert all(r.pretrain_steps == plan_pre for r in full)
+  quick = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, steps=7, variants=["cln", "cln-3x"])
+  assert [(r.name, r.steps) for r in quick] == [("cln-seed0", 7)]  # --quick leaves the 3x rows out
   quick = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, steps=7, variants=["early-1view", "condconv-nodropout"])
   assert [r.name for r in quick] == ["condconv-nodropout-seed0", "early-1view-seed0"]
   nodrop, one_view = quick
@@ -194,6 +198,7 @@ def test_reproduce_whole_plan_at_tiny_size_with_resume(tmp_path):
   assert doc["motivation"]["same_view"]["mean"] == pytest.approx(ev["runs"][0]["estimators"]["frame"]["view_average_cm"])
   assert "early fusion, one view" in text and "without modality dropout" in text and "from scratch" in text
   assert set(doc["pretraining"]) == {"condconv", "cln"}
+  assert set(doc["training_length"]["rows"]) == {"early", "cln"} and "## Training length" in text
   cfg = json.load(open(os.path.join(out, "runs", "condconv-nodropout-seed0", "config.json")))
   assert cfg["train"]["modality_keep_prob"] == 1.0
   # More steps: the finished runs resume from their checkpoints instead of starting again.
