@@ -245,11 +245,9 @@ def roll_poses(batch: dict) -> dict:
 
 def predict(run: Run, split, subsets, batch_size: int, pose: str = "true") -> tuple[dict, dict]:
   """One pass over `split` in frame order -> (frames: host arrays of the split's rows, {subset: outputs}).
-  `pose`: "true", or "rolled" (`roll_poses`) for the model's inputs."""
+  `pose`: "true", or "rolled" (`roll_poses`) for the model's inputs (`evaluate` checks it)."""
   from flexloc_jax import train
   from flexloc_jax.data import pipeline
-  if pose not in POSES:
-    raise ValueError(f"--pose={pose}: expected one of {', '.join(POSES)}")
   eval_fn = make_eval_fn(run.model)
   frames = {k: [] for k in ("target", "view", "frame", "timestamp", "modality_mask", "node_rot", "node_pos")}
   outs = {name: {} for name, _ in subsets}
