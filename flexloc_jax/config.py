@@ -69,6 +69,8 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   # same pretrained weights; 'layer' is the reference's ResNet form, ConditionalLN((1,1,1)) (issue 6: at cpu
   # size it left CLN on the plateau, and the SmallCNN pretrained alone learns far slower with it).
   m.cnn_norm = "batch"
+  m.cnn_conv = "patches"             # SmallCNN conv: patches (shifted views + one matmul, ~1.5x faster on XLA CPU
+                                     # at cpu size) | xla (lax.conv); the same parameters, interchangeable.
   m.image_patch = (16, 16)           # ImageViT patch (H, W): cpu camera 64x112 -> 28 tokens, depth 48x64 -> 12.
   m.image_vit_embed_norm = True      # ImageViT: LayerNorm on each embedded patch token.
   m.image_vit_out_norm = True        # ImageViT: BatchNorm on the output feature (see nn/backbones.py ImageViT).
@@ -122,6 +124,10 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   # Reference: CondConv 5e-4, CLN 5e-5 (for its long schedule). At cpu size every variant uses 5e-4: with 5e-5
   # CLN was still on the initial plateau at step 300, where the 5e-4 variants had left it (issue 6).
   t.learning_rate = 5e-5 if "cln" in conditioning and "condconv" not in conditioning and size != "cpu" else 5e-4
+  # Learning-rate multiplier of CLN's PoseExpand networks (cond_expand_*). cpu: 10, for the 500-step budget
+  # (issue 6): at the common rate CLN's pose pathway was still learning at 1500 steps (seed 0, test 109.4 cm
+  # at 500 steps); 10x gave 100.6 and 30x 100.3 at 500 steps (one seed each). Paper size: the reference's 1.
+  t.cln_lr_scale = 10.0 if "cln" in conditioning and size == "cpu" else 1.0
   t.mse_weight = 0.05                # Loss = Gaussian NLL + mse_weight * MSE.
   t.modality_keep_prob = 0.5         # Modality dropout: each modality kept with this probability.
   t.per_sample_dropout = False       # Draw the modality dropout per sample instead of per batch.

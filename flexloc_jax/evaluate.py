@@ -578,9 +578,10 @@ def open_eval_split(config, split: str, data_root: Optional[str] = None):
 def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str = "test", smooth: bool = False,
              data_root: Optional[str] = None, std_acc: float = kalman.DEFAULT_STD_ACC_CM_S2,
              trajectory_view: Optional[str] = None, batch_size: Optional[int] = None,
-             with_summary: bool = True, pose: str = "true") -> dict:
+             with_summary: bool = True, pose: str = "true", subsets: bool = True) -> dict:
   """Evaluates the workdirs (seeds of one variant) on `split`; writes the outputs; returns report.json's dict.
-  `pose="rolled"` gives each node the next node's pose (`roll_poses`): how much the model relies on it."""
+  `pose="rolled"` gives each node the next node's pose (`roll_poses`): how much the model relies on it.
+  `subsets=False` evaluates all modalities only, not also each modality subset (`modality_subsets`)."""
   if not workdirs:
     raise ValueError("--workdir: give at least one workdir")
   if pose not in POSES:
@@ -600,7 +601,7 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
       raise ValueError(f"--trajectory_view={trajectory_view}: not a view of {split} ({', '.join(view_names)})")
     view_id = view_names.index(trajectory_view)
   modalities = tuple(config.data.modalities)
-  subsets = modality_subsets(modalities)
+  subsets = modality_subsets(modalities) if subsets else modality_subsets(modalities)[:1]
   bs = int(batch_size or config.train.eval_batch_size)
 
   # 2-4. Predictions, estimators, metrics.

@@ -27,8 +27,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from flexloc_jax.nn.backbones import (AudioEncoder, ImageViT, RadarViT, ResNet18, SmallCNN, TransformerSpec,
-                                     resnet_frozen_prefixes)
+from flexloc_jax.nn.backbones import (CONV_IMPLS, AudioEncoder, ImageViT, RadarViT, ResNet18, SmallCNN,
+                                     TransformerSpec, resnet_frozen_prefixes)
 from flexloc_jax.nn.conditional import CondConvHyperNet, PoseExpand, cond_conv1d
 from flexloc_jax.nn import heads
 from flexloc_jax.nn.heads import Adapter, GaussianHead
@@ -51,6 +51,7 @@ class ModelSpec:
   cnn_widths: Sequence[int] = (16, 32, 64, 64)
   cnn_features: int = 128
   cnn_norm: str = "batch"            # SmallCNN's norm, which CLN modulates: 'batch' or 'layer' (SmallCNN)
+  cnn_conv: str = "patches"          # SmallCNN's convolution: 'patches' (one matmul) or 'xla' (same weights)
   image_patch: Sequence[int] = (16, 16)
   image_vit_embed_norm: bool = True
   image_vit_out_norm: bool = True
@@ -133,6 +134,8 @@ class ModelSpec:
       raise ValueError(f"config.model.image_backbone: {m.image_backbone!r}; expected one of {IMAGE_BACKBONES}")
     if m.cnn_norm not in CNN_NORMS:
       raise ValueError(f"config.model.cnn_norm: {m.cnn_norm!r}; expected one of {CNN_NORMS}")
+    if m.cnn_conv not in CONV_IMPLS:
+      raise ValueError(f"config.model.cnn_conv: {m.cnn_conv!r}; expected one of {CONV_IMPLS}")
     d = config.data
     if m.image_backbone == "vit":
       for name, hw in (("camera_hw", d.camera_hw), ("depth_hw", d.depth_hw)):
@@ -149,6 +152,7 @@ class ModelSpec:
     return cls(conditioning=m.conditioning, modalities=tuple(config.data.modalities),
                image_backbone=m.image_backbone, image_patch=tuple(m.image_patch),
                cnn_widths=tuple(m.cnn_widths), cnn_features=int(m.cnn_features), cnn_norm=m.cnn_norm,
+               cnn_conv=m.cnn_conv,
                image_vit_embed_norm=bool(m.image_vit_embed_norm), image_vit_out_norm=bool(m.image_vit_out_norm),
                camera_hw=tuple(d.camera_hw),
                depth_hw=tuple(d.depth_hw), radar_hw=tuple(d.radar_hw), skip_dropped=bool(m.skip_dropped),
@@ -185,7 +189,7 @@ def make_backbone(spec: ModelSpec, modality: str) -> nn.Module:
       return ImageViT(dataclasses.replace(spec.vit, pos_len=_tokens(hw, spec.image_patch) + 1), spec.image_patch,
                       embed_norm=spec.image_vit_embed_norm, out_norm=spec.image_vit_out_norm, name=name)
     if spec.image_backbone == "cnn":
-      return SmallCNN(spec.cnn_widths, spec.cnn_features, spec.cnn_norm, name=name)
+      return SmallCNN(spec.cnn_widths, spec.cnn_features, spec.cnn_norm, spec.cnn_conv, name=name)
     return ResNet18(spec.resnet_width, name=name)
   if modality == "radar":
     # pos_len = patches + 1: 65 at the reference's 256x16 map and 16x4 patches.
@@ -359,6 +363,12 @@ def frozen_mask(params, spec: ModelSpec):
     return True
 
   return jax.tree_util.tree_map_with_path(trainable, params)
+
+
+def pose_expand_mask(params):
+  """Pytree of bools, True for the parameters of CLN's PoseExpand networks (`cond_expand_<modality>`)."""
+  return jax.tree_util.tree_map_with_path(
+      lambda path, _: any(n.startswith(f"{COND_PREFIX}expand_") for n in _path_names(path)), params)
 
 
 def count_params(params, predicate=None) -> int:

@@ -97,6 +97,7 @@ class PlanRow:
   overrides: tuple = ()          # ((config key, value), ...) beyond the size's defaults
   seeds: str = "all"             # "all": the --seeds seeds; "one": seed 0 only
   splits: tuple = ("test",)      # bin/evaluate splits ("heldout": the train frames the run held out)
+  subsets: bool = False          # bin/evaluate also evaluates each modality subset (the dropout ablation's rows)
   select_last: bool = False      # validate only at the last step: the final checkpoint, no model selection
   steps_factor: int = 1          # train this many times the plan's steps (pretraining unchanged); --quick
                                  # leaves such rows out (at the quick steps they would repeat another row)
@@ -105,14 +106,15 @@ class PlanRow:
 PLAN = (
     # Table I, the CDF and the overhead table: every variant with the paper's training recipe.
     PlanRow("early", "early", "main"),
-    PlanRow("condconv", "condconv", "main"),
+    PlanRow("condconv", "condconv", "main", subsets=True),
     PlanRow("cln", "cln", "main"),
     PlanRow("late", "late", "main"),
     PlanRow("both", "both", "main"),
     PlanRow("pose_token", "pose_token", "main"),
     PlanRow("cross_attention", "cross_attention", "main"),
     # Modality dropout: condconv (keep prob 0.5 in "condconv") against keep prob 1.0 (no dropout).
-    PlanRow("condconv-nodropout", "condconv", "dropout", (("train.modality_keep_prob", 1.0),), seeds="one"),
+    PlanRow("condconv-nodropout", "condconv", "dropout", (("train.modality_keep_prob", 1.0),), seeds="one",
+            subsets=True),
     # Backbone pretraining: condconv and cln (pretrained in "condconv", "cln") from scratch.
     PlanRow("condconv-nopretrain", "condconv", "pretrain", (("pretrain.enabled", False),), seeds="one"),
     PlanRow("cln-nopretrain", "cln", "pretrain", (("pretrain.enabled", False),), seeds="one"),
@@ -176,7 +178,7 @@ class Run:
 
   def eval_command(self, split: str) -> list:
     return [sys.executable, os.path.join(ROOT, "bin", "evaluate"), f"--workdir={self.workdir}",
-            f"--out={self.eval_dir(split)}", f"--split={split}"]
+            f"--out={self.eval_dir(split)}", f"--split={split}"] + ([] if self.row.subsets else ["--nosubsets"])
 
 
 def _flag_value(v) -> str:

@@ -70,7 +70,13 @@ def make_optimizer(config, params, spec: models.ModelSpec) -> optax.GradientTran
   if t.grad_clip_norm > 0:
     tx = optax.chain(optax.clip_by_global_norm(t.grad_clip_norm), tx)
   labels = jax.tree.map(lambda trainable: "train" if trainable else "frozen", models.frozen_mask(params, spec))
-  return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+  transforms = {"train": tx, "frozen": optax.set_to_zero()}
+  if t.cln_lr_scale != 1.0:  # CLN's PoseExpand networks at their own learning rate.
+    expand = models.pose_expand_mask(params)
+    labels = jax.tree.map(lambda label, is_expand: "expand" if is_expand and label == "train" else label,
+                          labels, expand)
+    transforms["expand"] = optax.chain(tx, optax.scale(t.cln_lr_scale))
+  return optax.multi_transform(transforms, labels)
 
 
 # ------------------------------------------------------------------------------------------ steps

@@ -178,6 +178,10 @@ def test_bin_evaluate_end_to_end(trained):
   assert summary["variant"]["conditioning_params"] == printed["conditioning_params"] > 0
   assert summary["unconditioned"]["conditioning"] == "none"
   assert summary["overhead"]["extra_params"] == summary["variant"]["params"] - summary["unconditioned"]["params"]
+  # --nosubsets: all modalities only, the same numbers.
+  quick = evaluate.evaluate(workdirs, out_dir=str(base / "eval-nosubsets"), with_summary=False, subsets=False)
+  assert list(quick["modality_subsets"]) == ["all"]
+  assert quick["aggregate"]["frame"]["views"] == report["aggregate"]["frame"]["views"]
 
 
 def _one_line_error(proc, *needles):

@@ -273,8 +273,9 @@ def _np_conv3x3_s2(x, w):
 
 
 @pytest.mark.parametrize("conditioned", [False, True])
-@pytest.mark.parametrize("norm", ["batch", "layer"])
-def test_small_cnn_matches_numpy(norm, conditioned):
+@pytest.mark.parametrize("norm,conv", [("batch", "patches"), ("layer", "patches"), ("batch", "xla"),
+                                       ("layer", "xla")])
+def test_small_cnn_matches_numpy(norm, conv, conditioned):
   """SmallCNN (the cpu image backbone) against a numpy loop: 3x3 stride-2 convs, then train-mode BatchNorm
   (batch statistics, biased variance, eps 1e-5, per-channel affine) or the per-sample layer norm over H, W, C,
   then (conditioned) each sample's scalar pair (1 + dgamma) x + dbeta, ReLU; flatten, dense, ReLU."""
@@ -283,7 +284,7 @@ def test_small_cnn_matches_numpy(norm, conditioned):
   x = rng.normal(size=(3, 16, 24, 3)).astype(np.float32)
   widths = (4, 6)
   cln = rng.normal(size=(3, len(widths), 2)).astype(np.float32) * 0.5 if conditioned else None
-  mdl = SmallCNN(widths, 5, norm)
+  mdl = SmallCNN(widths, 5, norm, conv)
   variables = mdl.init(jax.random.key(0), x, train=False, cln=cln)
   p = jax.tree.map(np.asarray, variables["params"])
   assert ("bn1" in p) == (norm == "batch")
@@ -308,3 +309,29 @@ def test_small_cnn_matches_numpy(norm, conditioned):
   y = y.reshape(3, -1) @ p["fc"]["kernel"] + p["fc"]["bias"]
   np.testing.assert_allclose(np.asarray(out), np.maximum(y, 0), rtol=1e-4, atol=1e-4)
   assert out.shape == (3, 5)
+
+
+@pytest.mark.parametrize("shape,kernel,stride", [((2, 9, 13, 3), 3, 2), ((2, 8, 8, 5), 3, 1), ((1, 7, 6, 4), 1, 2),
+                                                 ((2, 11, 10, 2), 5, 2), ((3, 16, 24, 3), 3, 2)])
+def test_patch_conv_matches_lax_conv(shape, kernel, stride):
+  """patch_conv (shifted views + one matmul) against XLA's own convolution, values and both gradients, on odd
+  sizes, strides 1 and 2 and kernels 1, 3 and 5 with torch's symmetric padding."""
+  from flexloc_jax.nn.backbones import patch_conv
+  rng = np.random.default_rng(1)
+  x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+  w = jnp.asarray(rng.normal(size=(kernel, kernel, shape[-1], 6)), jnp.float32)
+  pad = (kernel - 1) // 2
+
+  def ref(x, w):
+    return jax.lax.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                        precision=jax.lax.Precision.HIGHEST)
+
+  ours = lambda x, w: patch_conv(x, w, stride, pad)
+  np.testing.assert_allclose(ours(x, w), ref(x, w), rtol=1e-4, atol=1e-4)
+  g = rng.normal(size=ref(x, w).shape).astype(np.float32)
+  loss = lambda f: lambda x, w: jnp.sum(f(x, w) * g)
+  for a, b in zip(jax.grad(loss(ours), (0, 1))(x, w), jax.grad(loss(ref), (0, 1))(x, w)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3)
+  with pytest.raises(ValueError, match="patch_conv"):
+    patch_conv(x[..., :1], w, stride, pad) if shape[-1] > 1 else patch_conv(x[0], w, stride, pad)

@@ -211,3 +211,26 @@ def test_shared_pretraining_waits_for_a_live_holder_and_takes_over_a_dead_one(tm
   assert open(f"{path}.lock").read() == str(os.getpid())
   release()
   assert not os.path.exists(f"{path}.lock")
+
+
+def test_cln_lr_scale_scales_only_the_pose_expand_updates():
+  """Adam's first update is lr * g / (|g| + eps) ~ lr * sign(g): with train.cln_lr_scale = s the PoseExpand
+  parameters (cond_expand_*) move s times as far as every other trainable parameter; frozen ones not at all."""
+  cfg = config_lib.get_config("cln", "tiny")
+  model = models.build_model(cfg)
+  params = models.init_variables(model, jax.random.key(0), cfg)["params"]
+  grads = jax.tree.map(lambda p: jnp.full_like(p, 0.5), params)
+  steps = {}
+  for scale in (1.0, 7.0):
+    cfg.train.cln_lr_scale = scale
+    tx = train.make_optimizer(cfg, params, model.spec)
+    steps[scale], _ = tx.update(grads, tx.init(params), params)
+  expand = models.pose_expand_mask(params)
+  assert any(jax.tree.leaves(expand)) and not all(jax.tree.leaves(expand))
+  lr = cfg.train.learning_rate
+  for is_expand, u1, u7, trainable in zip(jax.tree.leaves(expand), jax.tree.leaves(steps[1.0]),
+                                          jax.tree.leaves(steps[7.0]),
+                                          jax.tree.leaves(models.frozen_mask(params, model.spec))):
+    want = -lr if trainable else 0.0
+    np.testing.assert_allclose(u1, want, rtol=1e-5)
+    np.testing.assert_allclose(u7, want * (7.0 if is_expand else 1.0), rtol=1e-5)

@@ -31,6 +31,43 @@ def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:
                  use_bias=False, kernel_init=_conv_init, name=name)
 
 
+CONV_IMPLS = ("patches", "xla")
+
+
+def patch_conv(x: jax.Array, kernel: jax.Array, stride: int, pad: int) -> jax.Array:
+  """2D cross-correlation as one matmul: x (B, H, W, C), kernel (kh, kw, C, O), symmetric zero padding `pad`.
+
+  The kh*kw shifted, strided views of the padded input are concatenated on the channel axis, (B, Ho, Wo,
+  kh*kw*C) in (i, j, c) order, which is kernel.reshape(kh*kw*C, O)'s row order. Same result as
+  `lax.conv_general_dilated` (tests/test_backbones.py); on XLA's CPU backend it is faster for the SmallCNN's
+  few-channel convolutions (bin/bench conv_impl: ~1.5x on the cpu camera SmallCNN's forward + backward).
+  """
+  kh, kw, c, o = kernel.shape
+  if x.ndim != 4 or x.shape[-1] != c:
+    raise ValueError(f"patch_conv: expected x (B, H, W, {c}), got {x.shape}")
+  b, h, w, _ = x.shape
+  ho, wo = (h + 2 * pad - kh) // stride + 1, (w + 2 * pad - kw) // stride + 1
+  xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+  views = [xp[:, i:i + stride * (ho - 1) + 1:stride, j:j + stride * (wo - 1) + 1:stride, :]
+           for i in range(kh) for j in range(kw)]
+  patches = jnp.concatenate(views, axis=-1) if len(views) > 1 else views[0]
+  return jnp.dot(patches.reshape(b * ho * wo, kh * kw * c), kernel.reshape(kh * kw * c, o)).reshape(b, ho, wo, o)
+
+
+class PatchConv(nn.Module):
+  """Bias-free square convolution with torch's symmetric padding, computed by `patch_conv`. Its parameter is
+  `kernel` (k, k, C, O) with `_conv`'s init, so it is interchangeable with `_conv`'s nn.Conv (same weights)."""
+  features: int
+  kernel_size: int
+  stride: int
+
+  @nn.compact
+  def __call__(self, x):
+    k = self.kernel_size
+    kernel = self.param("kernel", _conv_init, (k, k, x.shape[-1], self.features))
+    return patch_conv(x, kernel, self.stride, (k - 1) // 2)
+
+
 class BasicBlock(nn.Module):
   """ResNet basic block; bn1/bn2 are BatchNorm, or CLN when `cln_pairs` (two (B, 2) arrays) is given."""
   features: int
@@ -95,11 +132,17 @@ class SmallCNN(nn.Module):
   widths: Sequence[int] = (16, 32, 64, 64)
   features: int = 128
   norm: str = "batch"
+  conv: str = "patches"  # 'patches' (PatchConv: one matmul per conv) or 'xla' (nn.Conv); the same weights
 
   @nn.compact
   def __call__(self, x, *, train: bool, cln: Optional[jax.Array] = None, sample_weight=None):
+    if self.conv not in CONV_IMPLS:
+      raise ValueError(f"SmallCNN: conv {self.conv!r}; expected one of {CONV_IMPLS}")
     for i, w in enumerate(self.widths):
-      x = _conv(w, 3, 2, f"conv{i + 1}")(x)
+      if self.conv == "patches":
+        x = PatchConv(w, 3, 2, name=f"conv{i + 1}")(x)
+      else:
+        x = _conv(w, 3, 2, f"conv{i + 1}")(x)
       if self.norm == "batch":
         x = BatchNorm(name=f"bn{i + 1}")(x, train, sample_weight)
       elif self.norm == "layer":
