@@ -18,6 +18,8 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              modality, adapters + hypernetworks, fusion, head + loss, optimizer update
   S.conv_under_cond          fwd + bwd of the size's image backbone on the step's camera images, plain and
                              inside `lax.cond` (why convolutional encoders are not skipped: ModelSpec.skips)
+  S.conv_impl                (SmallCNN sizes) the camera backbone's fwd + bwd with XLA's convolution and with
+                             `patch_conv` (model.cnn_conv), same weights, interleaved
   pipeline.batches_per_s     BatchIterator (cpu dataset, train split) against train_consumes_batches_per_s
   peak_rss_mb                peak resident memory of this process (it ran all the train steps above)
   peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours / torch 2.13 CPU,
@@ -322,6 +324,36 @@ def conv_under_cond(v: _Variant, reps: int) -> dict:
           "ratio": under / plain}
 
 
+def conv_impl(v: _Variant, reps: int) -> dict:
+  """The SmallCNN camera backbone's fwd + bwd on the step's camera images with its convolutions as XLA's
+  convolution (`model.cnn_conv=xla`) and as shifted views + one matmul (`patches`), the same weights, timed
+  interleaved: what `model.cnn_conv` buys."""
+  import dataclasses
+  cfg, spec = v.cfg, v.model.spec
+  b, n = BATCH[cfg.size], cfg.data.num_nodes
+  x = jax.random.uniform(jax.random.key(1), (b * n, *cfg.data.camera_hw, 3), jnp.float32)
+  fns, variables = {}, None
+  for impl in ("xla", "patches"):
+    mdl = models.make_backbone(dataclasses.replace(spec, cnn_conv=impl), "camera")
+    if variables is None:
+      variables = jax.jit(lambda k: mdl.init(k, x, train=False))(jax.random.key(0))
+
+    def loss(p, x, mdl=mdl):
+      y, _ = mdl.apply({**variables, "params": p}, x, train=True, mutable=["batch_stats"])
+      return jnp.sum(y ** 2)
+    fns[impl] = jax.jit(jax.grad(loss))
+  times = {impl: [] for impl in fns}
+  for impl, f in fns.items():
+    _block(f(variables["params"], x))
+  for _ in range(reps):
+    for impl, f in fns.items():
+      t0 = time.perf_counter()
+      _block(f(variables["params"], x))
+      times[impl].append(time.perf_counter() - t0)
+  med = {impl: float(np.median(t)) for impl, t in times.items()}
+  return {"images": b * n, "xla_s": med["xla"], "patches_s": med["patches"], "xla_over_patches": med["xla"] / med["patches"]}
+
+
 def bench_pipeline(consumes_batches_per_s: float, batches: int = 30) -> dict:
   """Batches/s of the training BatchIterator over the cpu dataset (built or simulated if missing)."""
   cfg = config_lib.get_config("condconv", "cpu")
@@ -398,6 +430,8 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
                         "condconv_full_step_s": res["train"]["condconv"]["full_step_s"]}
       log(f"{size}: image backbone under lax.cond")
       res["conv_under_cond"] = conv_under_cond(variants["condconv"], reps=3 if size == "cpu" else 1)
+      if variants["condconv"].model.spec.image_backbone == "cnn":
+        res["conv_impl"] = conv_impl(variants["condconv"], reps=7)
     out[size] = res
     del variants
   if pipeline_check and "cpu" in sizes:

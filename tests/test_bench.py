@@ -31,3 +31,17 @@ def test_bench_runs_at_tiny_size():
   parts = t["profile"]["condconv"]
   assert {"backbone_camera", "fusion", "head_and_loss", "optimizer_update"} <= set(parts)
   assert out["peak_rss_mb"] > 0 and out["matmul_peak_flops"] > 0
+
+
+def test_conv_impl_times_both_convolutions():
+  """bench.conv_impl: the SmallCNN's fwd + bwd with XLA's convolution and with patch_conv (same weights)."""
+  import types
+  from flexloc_jax import config as config_lib
+  from flexloc_jax import models
+  cfg = config_lib.get_config("condconv", "tiny")
+  cfg.model.image_backbone = "cnn"
+  v = types.SimpleNamespace(cfg=cfg, model=types.SimpleNamespace(spec=models.ModelSpec.from_config(cfg)))
+  out = bench.conv_impl(v, reps=1)
+  assert out["images"] == bench.BATCH["tiny"] * cfg.data.num_nodes
+  assert out["xla_s"] > 0 and out["patches_s"] > 0
+  assert out["xla_over_patches"] == pytest.approx(out["xla_s"] / out["patches_s"])
