@@ -20,6 +20,8 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              inside `lax.cond` (why convolutional encoders are not skipped: ModelSpec.skips)
   S.conv_impl                (SmallCNN sizes) the camera backbone's fwd + bwd with XLA's convolution and with
                              `patch_conv` (model.cnn_conv), same weights, interleaved
+  S.skip_convs               (SmallCNN sizes) condconv step time running dropped conv encoders against skipping
+                             them (model.skip_dropped_convs), same dropout draws, stepped in turn
   pipeline.batches_per_s     BatchIterator (cpu dataset, train split) against train_consumes_batches_per_s
   peak_rss_mb                peak resident memory of this process (it ran all the train steps above)
   peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours / torch 2.13 CPU,
@@ -354,6 +356,32 @@ def conv_impl(v: _Variant, reps: int) -> dict:
   return {"images": b * n, "xla_s": med["xla"], "patches_s": med["patches"], "xla_over_patches": med["xla"] / med["patches"]}
 
 
+def skip_convs(size: str, steps: int = 24) -> dict:
+  """condconv train steps with and without skipping dropped convolutional encoders (`model.skip_dropped_convs`),
+  stepped in turn on the same dropout draws; mean step time over all but the first two steps of each."""
+  orig = config_lib.get_config
+  variants = {}
+  try:
+    for skip in (False, True):
+      def patched(cond, sz, skip=skip):
+        c = orig(cond, sz)
+        c.model.skip_dropped_convs = skip
+        return c
+      config_lib.get_config = patched
+      variants[skip] = _Variant("condconv", size, BATCH[size])
+  finally:
+    config_lib.get_config = orig
+  times = {skip: [] for skip in variants}
+  for i in range(steps):
+    for skip, v in variants.items():
+      t0 = time.perf_counter()
+      v.state, metrics = v.compiled(v.state, v.batch, jax.random.key(i))
+      _block((v.state, metrics))
+      times[skip].append(time.perf_counter() - t0)
+  mean = {skip: float(np.mean(t[2:])) for skip, t in times.items()}
+  return {"steps": steps, "run_s": mean[False], "skip_s": mean[True], "run_over_skip": mean[False] / mean[True]}
+
+
 def bench_pipeline(consumes_batches_per_s: float, batches: int = 30) -> dict:
   """Batches/s of the training BatchIterator over the cpu dataset (built or simulated if missing)."""
   cfg = config_lib.get_config("condconv", "cpu")
@@ -432,6 +460,8 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
       res["conv_under_cond"] = conv_under_cond(variants["condconv"], reps=3 if size == "cpu" else 1)
       if variants["condconv"].model.spec.image_backbone == "cnn":
         res["conv_impl"] = conv_impl(variants["condconv"], reps=7)
+        log(f"{size}: skipping dropped convolutional encoders")
+        res["skip_convs"] = skip_convs(size)
     out[size] = res
     del variants
   if pipeline_check and "cpu" in sizes:

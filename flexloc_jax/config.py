@@ -111,8 +111,10 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.cov_init_std_cm = 50.0 if size == "cpu" else 0.0
   m.imagenet_weights = ""            # torchvision ResNet-18 state dict (.safetensors or .pth) for camera/depth.
   m.skip_dropped = True              # Skip a modality's encoder (lax.cond) when no sample of the batch has it.
-  m.skip_dropped_convs = False       # ... also for convolutional backbones (XLA CPU runs a conv's backward
-                                     # inside a conditional 15-20x slower: models.ModelSpec.skips).
+  # ... also for convolutional backbones. XLA CPU runs its own convolution's backward inside a conditional
+  # 15-20x slower (models.ModelSpec.skips), so off for the ResNets; the SmallCNN's patch_conv is a matmul
+  # (1.05x under lax.cond, bin/bench conv_under_cond), and skipping made the cpu condconv step 1.20x faster.
+  m.skip_dropped_convs = m.image_backbone == "cnn" and m.cnn_conv == "patches"
   # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.
   m.late_mean_scale_cm = (400.0, 250.0, 600.0)  # Local-frame (x, y, z) mean range in cm: nodes 2-3 m out, pitched
                                                 # down, see the car up to ~6 m ahead and ~2.5 m below.

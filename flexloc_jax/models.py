@@ -96,9 +96,10 @@ class ModelSpec:
 
   def skips(self, modality: str) -> bool:
     """True when a batch without `modality` skips its encoder (`skip_if_absent`). Convolutional backbones
-    skip only with `skip_dropped_convs`: under XLA's CPU backend a convolution's backward inside a
+    skip only with `skip_dropped_convs`: under XLA's CPU backend its own convolution's backward inside a
     conditional runs 15-20x slower than outside it (measured fwd+bwd at cpu shapes, 96 images: SmallCNN
-    96 ms -> 1962 ms, ResNet-18 width 16 311 ms -> 4533 ms), far more than the half of the steps it saves."""
+    96 ms -> 1962 ms, ResNet-18 width 16 311 ms -> 4533 ms), far more than the half of the steps it saves.
+    The SmallCNN's `patch_conv` (a matmul) is not affected, so the cpu config turns it on there."""
     return self.skip_dropped and (self.token_backbone(modality) or self.skip_dropped_convs)
 
   def num_cln_layers(self, modality: str) -> int:

@@ -45,3 +45,20 @@ def test_conv_impl_times_both_convolutions():
   assert out["images"] == bench.BATCH["tiny"] * cfg.data.num_nodes
   assert out["xla_s"] > 0 and out["patches_s"] > 0
   assert out["xla_over_patches"] == pytest.approx(out["xla_s"] / out["patches_s"])
+
+
+def test_skip_convs_times_both_settings(monkeypatch):
+  """bench.skip_convs: condconv steps running and skipping the dropped conv encoders, at tiny size with the
+  SmallCNN (the config restored afterwards)."""
+  from flexloc_jax import config as config_lib
+  orig = config_lib.get_config
+
+  def cnn(cond, size):
+    c = orig(cond, size)
+    c.model.image_backbone = "cnn"
+    return c
+  monkeypatch.setattr(config_lib, "get_config", cnn)
+  out = bench.skip_convs("tiny", steps=3)
+  assert config_lib.get_config is cnn
+  assert out["run_s"] > 0 and out["skip_s"] > 0
+  assert out["run_over_skip"] == pytest.approx(out["run_s"] / out["skip_s"])
