@@ -47,6 +47,7 @@ def test_conv_impl_times_both_convolutions():
   assert out["xla_over_patches"] == pytest.approx(out["xla_s"] / out["patches_s"])
 
 
+@pytest.mark.slow
 def test_skip_convs_times_both_settings(monkeypatch):
   """bench.skip_convs: condconv steps running and skipping the dropped conv encoders, at tiny size with the
   SmallCNN (the config restored afterwards)."""
