@@ -69,7 +69,7 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   # same pretrained weights; 'layer' is the reference's ResNet form, ConditionalLN((1,1,1)) (issue 6: at cpu
   # size it left CLN on the plateau, and the SmallCNN pretrained alone learns far slower with it).
   m.cnn_norm = "batch"
-  m.cnn_conv = "patches"             # SmallCNN conv: patches (shifted views + one matmul, ~1.5x faster on XLA CPU
+  m.cnn_conv = "patches"             # SmallCNN conv: patches (shifted views + one matmul, 1.38x faster on XLA CPU
                                      # at cpu size) | xla (lax.conv); the same parameters, interchangeable.
   m.image_patch = (16, 16)           # ImageViT patch (H, W): cpu camera 64x112 -> 28 tokens, depth 48x64 -> 12.
   m.image_vit_embed_norm = True      # ImageViT: LayerNorm on each embedded patch token.

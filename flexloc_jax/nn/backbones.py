@@ -40,7 +40,7 @@ def patch_conv(x: jax.Array, kernel: jax.Array, stride: int, pad: int) -> jax.Ar
   The kh*kw shifted, strided views of the padded input are concatenated on the channel axis, (B, Ho, Wo,
   kh*kw*C) in (i, j, c) order, which is kernel.reshape(kh*kw*C, O)'s row order. Same result as
   `lax.conv_general_dilated` (tests/test_backbones.py); on XLA's CPU backend it is faster for the SmallCNN's
-  few-channel convolutions (bin/bench conv_impl: ~1.5x on the cpu camera SmallCNN's forward + backward).
+  few-channel convolutions (bin/bench conv_impl: 1.38x on the cpu camera SmallCNN's forward + backward).
   """
   kh, kw, c, o = kernel.shape
   if x.ndim != 4 or x.shape[-1] != c:
