@@ -71,6 +71,8 @@ def make_optimizer(config, params, spec: models.ModelSpec) -> optax.GradientTran
     tx = optax.chain(optax.clip_by_global_norm(t.grad_clip_norm), tx)
   labels = jax.tree.map(lambda trainable: "train" if trainable else "frozen", models.frozen_mask(params, spec))
   transforms = {"train": tx, "frozen": optax.set_to_zero()}
+  if not t.cln_lr_scale > 0:
+    raise ValueError(f"config.train.cln_lr_scale: {t.cln_lr_scale}; expected a learning-rate multiplier > 0")
   if t.cln_lr_scale != 1.0:  # CLN's PoseExpand networks at their own learning rate.
     expand = models.pose_expand_mask(params)
     labels = jax.tree.map(lambda label, is_expand: "expand" if is_expand and label == "train" else label,

@@ -234,3 +234,6 @@ def test_cln_lr_scale_scales_only_the_pose_expand_updates():
     want = -lr if trainable else 0.0
     np.testing.assert_allclose(u1, want, rtol=1e-5)
     np.testing.assert_allclose(u7, want * (7.0 if is_expand else 1.0), rtol=1e-5)
+  cfg.train.cln_lr_scale = 0.0
+  with pytest.raises(ValueError, match="cln_lr_scale"):
+    train.make_optimizer(cfg, params, model.spec)
