@@ -96,8 +96,10 @@ def full_keep_keys(num_modalities: int, keep_prob: float, count: int, base: int 
 class _Variant:
   """One variant's state, compiled step and batch, on the default mesh."""
 
-  def __init__(self, name: str, size: str, batch_size: int):
+  def __init__(self, name: str, size: str, batch_size: int, model_overrides: dict | None = None):
     cfg = config_lib.get_config(VARIANTS[name], size)
+    for key, value in (model_overrides or {}).items():
+      cfg.model[key] = value
     cfg.train.batch_size = cfg.train.eval_batch_size = batch_size
     self.name, self.cfg, self.batch_size = name, cfg, batch_size
     self.mesh = sharding.make_mesh(cfg)
@@ -359,25 +361,11 @@ def conv_impl(v: _Variant, reps: int) -> dict:
 def skip_convs(size: str, steps: int = 24) -> dict:
   """condconv train steps with and without skipping dropped convolutional encoders (`model.skip_dropped_convs`),
   stepped in turn on the same dropout draws; mean step time over all but the first two steps of each."""
-  orig = config_lib.get_config
-  variants = {}
-  try:
-    for skip in (False, True):
-      def patched(cond, sz, skip=skip):
-        c = orig(cond, sz)
-        c.model.skip_dropped_convs = skip
-        return c
-      config_lib.get_config = patched
-      variants[skip] = _Variant("condconv", size, BATCH[size])
-  finally:
-    config_lib.get_config = orig
+  variants = {skip: _Variant("condconv", size, BATCH[size], {"skip_dropped_convs": skip}) for skip in (False, True)}
   times = {skip: [] for skip in variants}
   for i in range(steps):
     for skip, v in variants.items():
-      t0 = time.perf_counter()
-      v.state, metrics = v.compiled(v.state, v.batch, jax.random.key(i))
-      _block((v.state, metrics))
-      times[skip].append(time.perf_counter() - t0)
+      times[skip].append(v.step(jax.random.key(i)))
   mean = {skip: float(np.mean(t[2:])) for skip, t in times.items()}
   return {"steps": steps, "run_s": mean[False], "skip_s": mean[True], "run_over_skip": mean[False] / mean[True]}
 
