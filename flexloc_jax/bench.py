@@ -24,8 +24,11 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              them (model.skip_dropped_convs), same dropout draws, stepped in turn
   pipeline.batches_per_s     BatchIterator (cpu dataset, train split) against train_consumes_batches_per_s
   peak_rss_mb                peak resident memory of this process (it ran all the train steps above)
-  peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours / torch 2.13 CPU,
-                             when torch is installed (`pip install -e '.[torch]'`)
+  peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours (batch sharded
+                             over the host devices, as the train step) / torch 2.13 CPU, when torch is
+                             installed (`pip install -e '.[torch]'`); also unsharded (`..._one_device`)
+  peer.conv_ops              XLA's forward, input-gradient and filter-gradient convolution of each ResNet-18
+                             layer alone: ms and achieved GFLOP/s (against matmul_peak_flops)
 
 A benchmark prints figures; nothing here passes or fails. Medians resist the other jobs of a shared machine.
 """
@@ -386,9 +389,48 @@ def bench_pipeline(consumes_batches_per_s: float, batches: int = 30) -> dict:
           "batch_size": cfg.train.batch_size, "headroom": rate / consumes_batches_per_s}
 
 
+# ResNet-18's convolutions at 3x270x480, batch 4: (name, H, W, Cin, Cout, kernel, stride) of the input.
+RESNET18_CONVS = (("stem_7x7_s2", 270, 480, 3, 64, 7, 2), ("layer1_3x3", 68, 120, 64, 64, 3, 1),
+                  ("layer2_3x3", 34, 60, 128, 128, 3, 1), ("layer3_3x3", 17, 30, 256, 256, 3, 1),
+                  ("layer4_3x3", 9, 15, 512, 512, 3, 1))
+
+
+def resnet18_conv_ops(mesh, reps: int = 5) -> dict:
+  """Each of XLA's three convolutions in one ResNet-18 conv layer, timed alone on the peer's batch (sharded
+  over `mesh` like the train step): forward, input gradient (`dx`), filter gradient (`dk`), in ms and as
+  achieved GFLOP/s (2 * MACs / time). Shows which of them binds."""
+  batch_sh, rep = sharding.batch_sharding(mesh), sharding.replicated(mesh)
+  out = {}
+  for name, h, w, c, o, k, s in RESNET18_CONVS:
+    rng = np.random.default_rng(0)
+    p = (k - 1) // 2
+
+    def conv(x, kern, s=s, p=p):
+      return jax.lax.conv_general_dilated(x, kern, (s, s), ((p, p), (p, p)),
+                                          dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    x = jax.device_put(rng.random((4, h, w, c), np.float32), batch_sh)
+    kern = jax.device_put(rng.random((k, k, c, o), np.float32), rep)
+    y = jax.jit(conv)(x, kern)
+    dy = jax.device_put(np.ones(y.shape, np.float32), batch_sh)
+    ops = {"fwd": jax.jit(conv),
+           "dx": jax.jit(lambda x, kern, dy, conv=conv: jax.vjp(lambda x: conv(x, kern), x)[1](dy)[0]),
+           "dk": jax.jit(lambda x, kern, dy, conv=conv: jax.vjp(lambda kern: conv(x, kern), kern)[1](dy)[0])}
+    flops = 2.0 * y.size * k * k * c
+    row = {}
+    for op, f in ops.items():
+      args = (x, kern) if op == "fwd" else (x, kern, dy)
+      t = _time(f, *args, reps=reps)
+      row[f"{op}_ms"], row[f"{op}_gflops"] = t * 1e3, flops / t / 1e9
+    out[name] = row
+  return out
+
+
 def bench_peer(reps: int = 5) -> dict:
   """Paper-size ResNet-18 forward + backward at batch 4 (3x270x480, train-mode BatchNorm, loss = sum of
-  squared features): ours under XLA against torch's CPU path, interleaved, median step-time ratio."""
+  squared features): ours under XLA against torch's CPU path, interleaved, median step-time ratio.
+
+  `resnet18_ours_over_torch` runs ours as the train step does, the batch sharded over the default mesh (one
+  XLA host device per core); `..._one_device` is the same program unsharded, on the first device."""
   try:
     import torch
   except ImportError:
@@ -402,9 +444,13 @@ def bench_peer(reps: int = 5) -> dict:
   def loss(p, x):
     y, _ = module.apply({**variables, "params": p}, x, train=True, mutable=["batch_stats"])
     return jnp.sum(y ** 2)
+  mesh = jax.make_mesh((len(jax.devices()),), ("data",))
   ours = jax.jit(jax.grad(loss))
-  xj = jnp.asarray(x)
-  _block(ours(variables["params"], xj))
+  args = {"sharded": (jax.device_put(variables["params"], sharding.replicated(mesh)),
+                      jax.device_put(x, sharding.batch_sharding(mesh))),
+          "one_device": (variables["params"], jnp.asarray(x))}
+  for a in args.values():
+    _block(ours(*a))
   tm = TorchResNet18()
   tm.train()
   xt = torch.from_numpy(x.transpose(0, 3, 1, 2).copy())
@@ -413,17 +459,20 @@ def bench_peer(reps: int = 5) -> dict:
     tm.zero_grad(set_to_none=True)
     (tm.features(xt) ** 2).sum().backward()
   torch_step()
-  t_ours, t_torch = [], []
+  times = {"sharded": [], "one_device": [], "torch": []}
   for _ in range(reps):
-    t0 = time.perf_counter()
-    _block(ours(variables["params"], xj))
-    t_ours.append(time.perf_counter() - t0)
+    for key, a in args.items():
+      t0 = time.perf_counter()
+      _block(ours(*a))
+      times[key].append(time.perf_counter() - t0)
     t0 = time.perf_counter()
     torch_step()
-    t_torch.append(time.perf_counter() - t0)
-  o, t = float(np.median(t_ours)), float(np.median(t_torch))
-  return {"resnet18_ours_over_torch": o / t, "ours_s": o, "torch_s": t, "torch_version": torch.__version__,
-          "torch_threads": torch.get_num_threads(), "batch": 4, "input": [3, 270, 480]}
+    times["torch"].append(time.perf_counter() - t0)
+  o, o1, t = (float(np.median(times[k])) for k in ("sharded", "one_device", "torch"))
+  return {"resnet18_ours_over_torch": o / t, "resnet18_ours_over_torch_one_device": o1 / t, "ours_s": o,
+          "ours_one_device_s": o1, "torch_s": t, "torch_version": torch.__version__,
+          "torch_threads": torch.get_num_threads(), "devices": len(jax.devices()), "batch": 4,
+          "input": [3, 270, 480], "conv_ops": resnet18_conv_ops(mesh)}
 
 
 def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pipeline_check: bool = True,
