@@ -228,7 +228,8 @@ def _time(f, *args, reps: int) -> float:
 def profile(v: _Variant, reps: int) -> dict:
   """Seconds of fwd + bwd of each part of the variant's model alone, at the train step's shapes (every
   modality present, train mode): per-modality backbone, adapter (+ hypernetwork or CLN pose network),
-  fusion transformer, head + loss; and the optimizer update. `full_step_s` is the whole step for reference."""
+  fusion transformer, head + loss; and the optimizer update. `full_step_s` is the whole step for reference.
+  `achieved_gflops_per_s` is each part's XLA cost-analysis FLOPs over its time."""
   from flexloc_jax.nn.heads import Adapter, GaussianHead
   from flexloc_jax.nn.conditional import CondConvHyperNet, cond_conv1d
   from flexloc_jax.nn.transformer import TransformerEncoder
@@ -239,8 +240,12 @@ def profile(v: _Variant, reps: int) -> dict:
   batch = {k: jnp.asarray(a) for k, a in v.host_batch.items()}
   params = sharding.to_host(v.state.params)
   stats = sharding.to_host(v.state.batch_stats)
-  out = {}
+  out, flops = {}, {}
   grad = lambda loss: jax.jit(jax.grad(loss))
+
+  def timed(part, f, *args):
+    out[part] = _time(f, *args, reps=reps)
+    flops[part] = _flops(f.lower(*args).compile())
   for mi, modality in enumerate(spec.modalities):
     x = batch[modality].reshape((rows,) + batch[modality].shape[2:])
     avail = jnp.ones((rows,), bool)
@@ -259,7 +264,7 @@ def profile(v: _Variant, reps: int) -> dict:
       y, _ = Part().apply({**variables, "params": p}, x, avail, rngs={"dropout": jax.random.key(0)},
                           mutable=["batch_stats"])
       return jnp.sum(y ** 2)
-    out[f"backbone_{modality}"] = _time(grad(loss), variables["params"], reps=reps)
+    timed(f"backbone_{modality}", grad(loss), variables["params"])
   # Adapters (+ hypernetworks under CondConv), all modalities.
   feat_dim = {m: spec.feature_dim(m) for m in spec.modalities}
   pose = batch["pose7"].reshape(rows, 7)
@@ -278,16 +283,16 @@ def profile(v: _Variant, reps: int) -> dict:
 
   feats = {m: jnp.ones((rows, feat_dim[m]), jnp.float32) for m in spec.modalities}
   ap = Adapters().init(jax.random.key(0), feats, pose)
-  out["adapters_and_hypernets"] = _time(grad(lambda p: sum(jnp.sum(t ** 2) for t in Adapters().apply(p, feats, pose))),
-                                        ap, reps=reps)
+  timed("adapters_and_hypernets", grad(lambda p: sum(jnp.sum(t ** 2) for t in Adapters().apply(p, feats, pose))),
+        ap)
   f = spec.fusion
   t = sum(spec.slot_tokens(m) for m in spec.modalities) * n
   tokens = jnp.ones((b, t, spec.token_dim), jnp.float32)
   key_mask = jnp.ones((b, t), bool)
   enc = TransformerEncoder(f.depth, f.heads, f.dim_head, f.mlp_dim, f.dropout, affine_norm=True)
   ep = enc.init(jax.random.key(0), tokens, train=False, key_mask=key_mask)
-  out["fusion"] = _time(grad(lambda p: jnp.sum(enc.apply(p, tokens, train=True, key_mask=key_mask,
-                                                         rngs={"dropout": jax.random.key(0)}) ** 2)), ep, reps=reps)
+  timed("fusion", grad(lambda p: jnp.sum(enc.apply(p, tokens, train=True, key_mask=key_mask,
+                                                   rngs={"dropout": jax.random.key(0)}) ** 2)), ep)
   head = GaussianHead(spec.head_hidden, spec.mean_scale_cm)
   pooled = jnp.ones((b, spec.token_dim), jnp.float32)
   hp = head.init(jax.random.key(0), pooled)
@@ -295,7 +300,7 @@ def profile(v: _Variant, reps: int) -> dict:
   def head_loss(p):
     mean, cov = head.apply(p, pooled)
     return models.gaussian_loss(mean, cov, batch["target"], batch["valid"], cfg.train.mse_weight)[0]
-  out["head_and_loss"] = _time(grad(head_loss), hp, reps=reps)
+  timed("head_and_loss", grad(head_loss), hp)
   import optax
   opt_state = v.tx.init(params)
   grads = jax.tree.map(jnp.ones_like, params)
@@ -304,8 +309,10 @@ def profile(v: _Variant, reps: int) -> dict:
   def update(g, s, p):
     u, s = v.tx.update(g, s, p)
     return optax.apply_updates(p, u), s
-  out["optimizer_update"] = _time(update, grads, opt_state, params, reps=reps)
+  timed("optimizer_update", update, grads, opt_state, params)
   out["sum_of_parts"] = float(sum(out.values()))
+  # What each part achieves: its XLA cost-analysis FLOPs over its time (compare matmul_peak_flops).
+  out["achieved_gflops_per_s"] = {k: flops[k] / out[k] / 1e9 for k in flops}
   return out
 
 
@@ -395,13 +402,13 @@ RESNET18_CONVS = (("stem_7x7_s2", 270, 480, 3, 64, 7, 2), ("layer1_3x3", 68, 120
                   ("layer4_3x3", 9, 15, 512, 512, 3, 1))
 
 
-def resnet18_conv_ops(mesh, reps: int = 5) -> dict:
+def resnet18_conv_ops(mesh, reps: int = 5, convs=RESNET18_CONVS) -> dict:
   """Each of XLA's three convolutions in one ResNet-18 conv layer, timed alone on the peer's batch (sharded
   over `mesh` like the train step): forward, input gradient (`dx`), filter gradient (`dk`), in ms and as
   achieved GFLOP/s (2 * MACs / time). Shows which of them binds."""
   batch_sh, rep = sharding.batch_sharding(mesh), sharding.replicated(mesh)
   out = {}
-  for name, h, w, c, o, k, s in RESNET18_CONVS:
+  for name, h, w, c, o, k, s in convs:
     rng = np.random.default_rng(0)
     p = (k - 1) // 2
 

@@ -30,6 +30,8 @@ def test_bench_runs_at_tiny_size():
   assert t["infer"]["batch1_ms"] > 0 and t["infer"]["batch64_samples_per_s"] > 0
   parts = t["profile"]["condconv"]
   assert {"backbone_camera", "fusion", "head_and_loss", "optimizer_update"} <= set(parts)
+  rates = parts["achieved_gflops_per_s"]
+  assert set(rates) == set(parts) - {"sum_of_parts", "achieved_gflops_per_s"} and all(r > 0 for r in rates.values())
   assert out["peak_rss_mb"] > 0 and out["matmul_peak_flops"] > 0
 
 
@@ -63,3 +65,15 @@ def test_skip_convs_times_both_settings(monkeypatch):
   assert config_lib.get_config is cnn
   assert out["run_s"] > 0 and out["skip_s"] > 0
   assert out["run_over_skip"] == pytest.approx(out["run_s"] / out["skip_s"])
+
+
+def test_resnet18_conv_ops_times_the_three_convolutions():
+  """bench.resnet18_conv_ops on one small layer: forward, input gradient and filter gradient, each as ms and
+  as 2 * MACs / time."""
+  mesh = jax.make_mesh((1,), ("data",), devices=jax.devices()[:1])
+  out = bench.resnet18_conv_ops(mesh, reps=1, convs=(("small", 9, 11, 3, 4, 3, 2),))
+  row = out["small"]
+  macs = 5 * 6 * 9 * 3 * 4 * 4  # output 5x6 (stride 2, pad 1) x kernel taps x Cin x Cout x batch 4
+  for op in ("fwd", "dx", "dk"):
+    assert row[f"{op}_ms"] > 0
+    assert row[f"{op}_gflops"] == pytest.approx(2 * macs / (row[f"{op}_ms"] / 1e3) / 1e9)
