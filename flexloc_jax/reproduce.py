@@ -101,6 +101,8 @@ class PlanRow:
   select_last: bool = False      # validate only at the last step: the final checkpoint, no model selection
   steps_factor: int = 1          # train this many times the plan's steps (pretraining unchanged); --quick
                                  # leaves such rows out (at the quick steps they would repeat another row)
+  opt_in: bool = False           # run only with --steps_study (or when named in --variants); the report
+                                 # still includes its finished runs
 
 
 PLAN = (
@@ -124,8 +126,9 @@ PLAN = (
             seeds="one", splits=("test", "heldout"), select_last=True),
     # Training length: early fusion and CLN at 3x the steps. At the plan's steps CLN had not separated from
     # early fusion; is it undertrained (CLN's pose pathway, two scalars per norm, learns slowly)?
-    PlanRow("early-3x", "early", "steps", seeds="one", steps_factor=3),
-    PlanRow("cln-3x", "cln", "steps", seeds="one", steps_factor=3),
+    # Opt-in (--steps_study): at ~15 min a run on 2 cores they would take the full plan past its 90 minutes.
+    PlanRow("early-3x", "early", "steps", seeds="one", steps_factor=3, opt_in=True),
+    PlanRow("cln-3x", "cln", "steps", seeds="one", steps_factor=3, opt_in=True),
 )
 MOTIVATION_TRAIN_FRACTION = 0.8
 
@@ -187,8 +190,9 @@ def _flag_value(v) -> str:
 
 def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int] = None,
               pretrain_steps: Optional[int] = None, variants: Sequence[str] = (),
-              data_root: Optional[str] = None) -> list:
-  """The runs of `PLAN` (restricted to the row names in `variants`, when given) for `seeds` seeds."""
+              data_root: Optional[str] = None, steps_study: bool = False) -> list:
+  """The runs of `PLAN` (restricted to the row names in `variants`, when given) for `seeds` seeds. Opt-in
+  rows are included with `steps_study` or when `variants` names them."""
   if size not in SIZES:
     raise ValueError(f"--size={size}: expected one of {', '.join(SIZES)}")
   if seeds < 1:
@@ -205,6 +209,8 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
   runs = []
   for row in PLAN:
     if (variants and row.name not in variants) or (quick and row.steps_factor != 1):
+      continue
+    if row.opt_in and not steps_study and row.name not in variants:
       continue
     for seed in (range(seeds) if row.seeds == "all" else (0,)):
       runs.append(Run(row, seed, os.path.join(out, "runs", f"{row.name}-seed{seed}"), size, steps * row.steps_factor,
@@ -1050,7 +1056,7 @@ def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
 def reproduce(out: str, size: str = "cpu", seeds: Optional[int] = None, quick: bool = False,
               steps: Optional[int] = None, pretrain_steps: Optional[int] = None, variants: Sequence[str] = (),
               jobs: int = 1, report_only: bool = False, data_root: Optional[str] = None,
-              command: Optional[str] = None) -> dict:
+              command: Optional[str] = None, steps_study: bool = False) -> dict:
   """Runs what is missing of the plan (unless `report_only`) and writes the report; returns its summary."""
   t0 = time.time()
   out = os.path.abspath(out)
@@ -1058,7 +1064,10 @@ def reproduce(out: str, size: str = "cpu", seeds: Optional[int] = None, quick: b
   if jobs < 1:
     raise ValueError(f"--jobs={jobs}: expected >= 1")
   data_root = os.path.abspath(data_root) if data_root else None
-  runs = make_plan(out, size, seeds, quick, steps, pretrain_steps, variants, data_root)
+  runs = make_plan(out, size, seeds, quick, steps, pretrain_steps, variants, data_root, steps_study)
+  # The report also covers the opt-in rows that an earlier --steps_study invocation finished.
+  report_runs = runs + [r for r in make_plan(out, size, seeds, quick, steps, pretrain_steps, variants, data_root, True)
+                        if r.row.opt_in and r.name not in {x.name for x in runs} and run_finished(r)]
   os.makedirs(out, exist_ok=True)
   outcome = {"runs": {}, "data_wall_s": 0.0}
   if not report_only:
@@ -1072,8 +1081,8 @@ def reproduce(out: str, size: str = "cpu", seeds: Optional[int] = None, quick: b
   if not report_only:
     with open(os.path.join(out, "reproduce-log.jsonl"), "a") as fh:
       fh.write(json.dumps(entry) + "\n")
-  doc = write_report(out, runs, size, outcome["runs"])
-  log(f"reproduce: report {os.path.join(out, 'REPORT.md')} ({len(doc['runs'])} of {len(runs)} runs finished"
+  doc = write_report(out, report_runs, size, outcome["runs"])
+  log(f"reproduce: report {os.path.join(out, 'REPORT.md')} ({len(doc['runs'])} of {len(report_runs)} runs finished"
       f"{', failed: ' + ', '.join(failed) if failed else ''}); wall {_fmt_s(time.time() - t0)}")
   if interrupted:
     log(f"interrupted: {interrupted} received: the running runs saved their checkpoints; rerun the same command to "

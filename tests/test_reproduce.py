@@ -59,10 +59,13 @@ def test_train_view_frames_selects_views_and_holds_out_the_last_frames():
 
 
 def test_plan_quick_full_overrides_and_commands(tmp_path):
-  full = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False)
-  names = {r.row.name for r in full}
+  default = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False)
   assert {"early", "condconv", "cln", "both", "late", "pose_token", "cross_attention", "condconv-nodropout",
-          "condconv-nopretrain", "cln-nopretrain", "early-1view", "early-3x", "cln-3x"} == names
+          "condconv-nopretrain", "cln-nopretrain", "early-1view"} == {r.row.name for r in default}
+  full = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False, steps_study=True)
+  assert {r.row.name for r in full} - {r.row.name for r in default} == {"early-3x", "cln-3x"}  # opt-in rows
+  named = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=False, variants=["cln-3x"])
+  assert [r.name for r in named] == ["cln-3x-seed0"]  # naming an opt-in row runs it
   per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN}
   assert len(full) == sum(per_row.values()) and per_row["condconv"] == 3 and per_row["early-1view"] == 1
   plan_steps, plan_pre = reproduce.STEPS["cpu"]["full"]
@@ -189,7 +192,7 @@ def test_reproduce_reports_a_failing_run_and_goes_on(tmp_path):
 @pytest.mark.slow
 def test_reproduce_whole_plan_at_tiny_size_with_resume(tmp_path):
   out, data = str(tmp_path / "out"), str(tmp_path / "data")
-  res = _reproduce(out, data, "--jobs=2")
+  res = _reproduce(out, data, "--jobs=2", "--steps-study")
   assert res.returncode == 0, res.stderr[-3000:]
   names = [r.name for r in reproduce.PLAN if r.study == "main"]
   doc, text = _check_report_matches_runs(out, names)
@@ -199,6 +202,10 @@ def test_reproduce_whole_plan_at_tiny_size_with_resume(tmp_path):
   assert "early fusion, one view" in text and "without modality dropout" in text and "from scratch" in text
   assert set(doc["pretraining"]) == {"condconv", "cln"}
   assert set(doc["training_length"]["rows"]) == {"early", "cln"} and "## Training length" in text
+  # A later invocation without --steps-study still reports the opt-in runs that are finished.
+  only = _reproduce(out, data, "--report-only")
+  assert only.returncode == 0, only.stderr[-3000:]
+  assert "## Training length" in open(os.path.join(out, "REPORT.md")).read()
   cfg = json.load(open(os.path.join(out, "runs", "condconv-nodropout-seed0", "config.json")))
   assert cfg["train"]["modality_keep_prob"] == 1.0
   # More steps: the finished runs resume from their checkpoints instead of starting again.
