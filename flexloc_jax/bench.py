@@ -493,21 +493,21 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
   out["matmul_peak_flops"] = peak = matmul_peak()
   for size in sizes:
     res = bench_train(size, peak, steps[size], tuple(variants))
-    variants = res.pop("_variants")
+    condconv = res.pop("_variants")["condconv"]
     log(f"{size}: inference")
-    res["infer"] = bench_infer(variants["condconv"], reps=5 if size == "cpu" else 2)
+    res["infer"] = bench_infer(condconv, reps=5 if size == "cpu" else 2)
     if profile_parts:
       log(f"{size}: profile breakdown (condconv)")
-      res["profile"] = {"condconv": profile(variants["condconv"], reps=5 if size == "cpu" else 2),
+      res["profile"] = {"condconv": profile(condconv, reps=5 if size == "cpu" else 2),
                         "condconv_full_step_s": res["train"]["condconv"]["full_step_s"]}
       log(f"{size}: image backbone under lax.cond")
-      res["conv_under_cond"] = conv_under_cond(variants["condconv"], reps=3 if size == "cpu" else 1)
-      if variants["condconv"].model.spec.image_backbone == "cnn":
-        res["conv_impl"] = conv_impl(variants["condconv"], reps=7)
+      res["conv_under_cond"] = conv_under_cond(condconv, reps=3 if size == "cpu" else 1)
+      if condconv.model.spec.image_backbone == "cnn":
+        res["conv_impl"] = conv_impl(condconv, reps=7)
         log(f"{size}: skipping dropped convolutional encoders")
         res["skip_convs"] = skip_convs(size)
     out[size] = res
-    del variants
+    del condconv  # free this size's compiled steps and states before the next size
   if pipeline_check and "cpu" in sizes:
     log("input pipeline")
     consumes = out["cpu"]["train"]["condconv"]["samples_per_s"] / BATCH["cpu"]

@@ -21,7 +21,8 @@ def test_matmul_peak_is_a_rate():
 
 @pytest.mark.slow
 def test_bench_runs_at_tiny_size():
-  out = bench.run(("tiny",), peer=False, pipeline_check=False, variants=("early", "condconv"))
+  # Two sizes in one run, as --size=all does (the tiny size twice: the second pass is the second size's loop).
+  out = bench.run(("tiny", "tiny"), peer=False, pipeline_check=False, variants=("early", "condconv"))
   t = out["tiny"]
   assert t["compiles_per_100_steps"] == 1  # varied masks and dropout draws never recompile
   for v in ("early", "condconv"):
