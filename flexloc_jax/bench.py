@@ -228,8 +228,10 @@ def _time(f, *args, reps: int) -> float:
 def profile(v: _Variant, reps: int) -> dict:
   """Seconds of fwd + bwd of each part of the variant's model alone, at the train step's shapes (every
   modality present, train mode): per-modality backbone, adapter (+ hypernetwork or CLN pose network),
-  fusion transformer, head + loss; and the optimizer update. `full_step_s` is the whole step for reference.
-  `achieved_gflops_per_s` is each part's XLA cost-analysis FLOPs over its time."""
+  fusion transformer, head + loss; and the optimizer update. Each part runs as the step runs it: its batch
+  sharded over the step's mesh, parameters replicated, frozen ResNet stages under stop_gradient. `full_step_s`
+  is the whole step for reference. `achieved_gflops_per_s` is each part's XLA cost-analysis FLOPs over its
+  time."""
   from flexloc_jax.nn.heads import Adapter, GaussianHead
   from flexloc_jax.nn.conditional import CondConvHyperNet, cond_conv1d
   from flexloc_jax.nn.transformer import TransformerEncoder
@@ -237,7 +239,9 @@ def profile(v: _Variant, reps: int) -> dict:
   spec, cfg = v.model.spec, v.cfg
   b, n = v.batch_size, cfg.data.num_nodes
   rows = b * n
-  batch = {k: jnp.asarray(a) for k, a in v.host_batch.items()}
+  data = lambda a: jax.device_put(np.asarray(a), sharding.batch_sharding(v.mesh))  # leading axis split
+  rep = lambda tree: jax.device_put(tree, sharding.replicated(v.mesh))
+  host = {k: np.asarray(a) for k, a in v.host_batch.items()}
   params = sharding.to_host(v.state.params)
   stats = sharding.to_host(v.state.batch_stats)
   out, flops = {}, {}
@@ -246,9 +250,9 @@ def profile(v: _Variant, reps: int) -> dict:
   def timed(part, f, *args):
     out[part] = _time(f, *args, reps=reps)
     flops[part] = _flops(f.lower(*args).compile())
-  for mi, modality in enumerate(spec.modalities):
-    x = batch[modality].reshape((rows,) + batch[modality].shape[2:])
-    avail = jnp.ones((rows,), bool)
+  for modality in spec.modalities:
+    x = data(host[modality].reshape((rows,) + host[modality].shape[2:]))
+    avail = data(np.ones((rows,), bool))
 
     class Part(nn.Module):
       @nn.compact
@@ -259,15 +263,17 @@ def profile(v: _Variant, reps: int) -> dict:
     variables = {"params": {bb: params[bb]}}
     if stats and bb in stats:
       variables["batch_stats"] = {bb: stats[bb]}
+    trainable = models.frozen_mask(variables["params"], spec)
 
-    def loss(p, x=x, avail=avail, variables=variables):
+    def loss(p, x, avail, variables=variables, trainable=trainable):
+      p = jax.tree.map(lambda a, keep: a if keep else jax.lax.stop_gradient(a), p, trainable)
       y, _ = Part().apply({**variables, "params": p}, x, avail, rngs={"dropout": jax.random.key(0)},
                           mutable=["batch_stats"])
       return jnp.sum(y ** 2)
-    timed(f"backbone_{modality}", grad(loss), variables["params"])
+    timed(f"backbone_{modality}", grad(loss), rep(variables["params"]), x, avail)
   # Adapters (+ hypernetworks under CondConv), all modalities.
   feat_dim = {m: spec.feature_dim(m) for m in spec.modalities}
-  pose = batch["pose7"].reshape(rows, 7)
+  pose = data(host["pose7"].reshape(rows, 7))
 
   class Adapters(nn.Module):
     @nn.compact
@@ -281,29 +287,30 @@ def profile(v: _Variant, reps: int) -> dict:
         outs.append(tok)
       return outs
 
-  feats = {m: jnp.ones((rows, feat_dim[m]), jnp.float32) for m in spec.modalities}
-  ap = Adapters().init(jax.random.key(0), feats, pose)
-  timed("adapters_and_hypernets", grad(lambda p: sum(jnp.sum(t ** 2) for t in Adapters().apply(p, feats, pose))),
-        ap)
+  feats = {m: data(np.ones((rows, feat_dim[m]), np.float32)) for m in spec.modalities}
+  ap = rep(Adapters().init(jax.random.key(0), feats, pose))
+  timed("adapters_and_hypernets",
+        grad(lambda p, feats, pose: sum(jnp.sum(t ** 2) for t in Adapters().apply(p, feats, pose))), ap, feats, pose)
   f = spec.fusion
   t = sum(spec.slot_tokens(m) for m in spec.modalities) * n
-  tokens = jnp.ones((b, t, spec.token_dim), jnp.float32)
-  key_mask = jnp.ones((b, t), bool)
+  tokens = data(np.ones((b, t, spec.token_dim), np.float32))
+  key_mask = data(np.ones((b, t), bool))
   enc = TransformerEncoder(f.depth, f.heads, f.dim_head, f.mlp_dim, f.dropout, affine_norm=True)
-  ep = enc.init(jax.random.key(0), tokens, train=False, key_mask=key_mask)
-  timed("fusion", grad(lambda p: jnp.sum(enc.apply(p, tokens, train=True, key_mask=key_mask,
-                                                   rngs={"dropout": jax.random.key(0)}) ** 2)), ep)
+  ep = rep(enc.init(jax.random.key(0), tokens, train=False, key_mask=key_mask))
+  timed("fusion", grad(lambda p, tokens, key_mask: jnp.sum(enc.apply(
+      p, tokens, train=True, key_mask=key_mask, rngs={"dropout": jax.random.key(0)}) ** 2)), ep, tokens, key_mask)
   head = GaussianHead(spec.head_hidden, spec.mean_scale_cm)
-  pooled = jnp.ones((b, spec.token_dim), jnp.float32)
-  hp = head.init(jax.random.key(0), pooled)
+  pooled = data(np.ones((b, spec.token_dim), np.float32))
+  hp = rep(head.init(jax.random.key(0), pooled))
 
-  def head_loss(p):
+  def head_loss(p, pooled, target, valid):
     mean, cov = head.apply(p, pooled)
-    return models.gaussian_loss(mean, cov, batch["target"], batch["valid"], cfg.train.mse_weight)[0]
-  timed("head_and_loss", grad(head_loss), hp)
+    return models.gaussian_loss(mean, cov, target, valid, cfg.train.mse_weight)[0]
+  timed("head_and_loss", grad(head_loss), hp, pooled, data(host["target"]), data(host["valid"]))
   import optax
-  opt_state = v.tx.init(params)
-  grads = jax.tree.map(jnp.ones_like, params)
+  params = rep(params)
+  opt_state = rep(v.tx.init(params))
+  grads = rep(jax.tree.map(jnp.ones_like, params))
 
   @jax.jit
   def update(g, s, p):

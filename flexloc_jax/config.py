@@ -103,6 +103,7 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.kernel_size = 5                  # CondConv: S taps, 'same' padding.
   m.hyper_hidden = (64, 128)         # CondConv hypernetwork trunk widths (7 -> 64 -> 128).
   m.pose_expand_hidden = 16          # CLN PoseExpand hidden width (7 -> 16 -> 16 -> 2L).
+  m.pose_expand_zero_init = False    # CLN: PoseExpand's output layer starts at zero (every norm starts plain).
   # Head.
   m.head_hidden = m.token_dim        # Gaussian head hidden width (two distinct layers).
   m.mean_scale_cm = 200.0            # Mean = (sigmoid - 0.5) * 2 * scale: predictions span +-200 cm.

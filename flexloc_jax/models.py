@@ -72,6 +72,7 @@ class ModelSpec:
   kernel_size: int = 5
   hyper_hidden: Sequence[int] = (64, 128)
   pose_expand_hidden: int = 16
+  pose_expand_zero_init: bool = False
   head_hidden: int = 256
   mean_scale_cm: float = 200.0
   cov_init_std_cm: float = 0.0
@@ -162,7 +163,8 @@ class ModelSpec:
                audio_pos_len=m.audio_pos_len, radar_patch=tuple(m.radar_patch), audio_window=m.audio_window,
                audio_hop=m.audio_hop, adapter_hidden=m.adapter_hidden, token_dim=m.token_dim, fusion=fusion,
                num_kernels=m.num_kernels, kernel_size=m.kernel_size, hyper_hidden=tuple(m.hyper_hidden),
-               pose_expand_hidden=m.pose_expand_hidden, head_hidden=m.head_hidden,
+               pose_expand_hidden=m.pose_expand_hidden, pose_expand_zero_init=bool(m.pose_expand_zero_init),
+               head_hidden=m.head_hidden,
                mean_scale_cm=m.mean_scale_cm, cov_init_std_cm=float(m.cov_init_std_cm))
 
 
@@ -231,7 +233,8 @@ def encode_slot(spec: ModelSpec, modality: str, x, avail, pose, *, train: bool):
   kw = {}
   if s.cln:
     num = s.num_cln_layers(modality)
-    kw["cln"] = PoseExpand(num, s.pose_expand_hidden, name=f"{COND_PREFIX}expand_{modality}")(pose)
+    kw["cln"] = PoseExpand(num, s.pose_expand_hidden, s.pose_expand_zero_init,
+                           name=f"{COND_PREFIX}expand_{modality}")(pose)
   if s.token_backbone(modality) and s.conditioning in ("pose_token", "cross_attention"):
     emb = Linear(s.vit.dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)  # (B*N, dim)
     kw["pose_token" if s.conditioning == "pose_token" else "pose_context"] = \

@@ -33,15 +33,19 @@ class Linear(nn.Module):
   features: int
   use_bias: bool = True
   xavier: bool = False  # Reference adapters and head use Xavier-uniform weights, default biases.
+  zero_init: bool = False  # Kernel and bias start at zero (the layer outputs 0 until it has trained).
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     fan_in = x.shape[-1]
     kinit = nn.initializers.xavier_uniform() if self.xavier else torch_uniform(fan_in)
+    binit = torch_uniform(fan_in)
+    if self.zero_init:
+      kinit = binit = nn.initializers.zeros
     kernel = self.param("kernel", kinit, (fan_in, self.features))
     y = jnp.dot(x, kernel)
     if self.use_bias:
-      y = y + self.param("bias", torch_uniform(fan_in), (self.features,))
+      y = y + self.param("bias", binit, (self.features,))
     return y
 
 
