@@ -6,7 +6,8 @@ Everything is measured in one run on this machine, and every ratio is measured s
   S.train.V.samples_per_s    train step of variant V at size S with the default per-batch modality dropout
                              (median over steps with varied dropout draws; dropped modalities are skipped)
   S.train.V.full_step_s      the same compiled step on draws that keep all four modalities
-  S.train.V.mfu              XLA cost-analysis FLOPs of the compiled step / full_step_s / matmul_peak_flops
+  S.train.V.mfu              XLA cost-analysis FLOPs of the compiled step (summed over the mesh's devices:
+                             `_flops`) / full_step_s / matmul_peak_flops
                              (cost analysis counts a skipped branch as if it ran, so the full step is the one
                              whose FLOPs it reports)
   S.overhead.*_over_early    median step-time ratios, the variants stepped in turn on the same dropout draws
@@ -63,11 +64,15 @@ def _block(x):
   return jax.block_until_ready(x)
 
 
-def _flops(compiled) -> float:
+def _flops(compiled, devices: int = 1) -> float:
+  """XLA cost-analysis FLOPs of a compiled program over all its `devices`. An SPMD-partitioned program's
+  cost analysis is one device's share (a matmul sharded over 2 devices reports half its FLOPs), so it is
+  multiplied by the device count; work replicated on every device (the optimizer update) then counts once
+  per device."""
   cost = compiled.cost_analysis()
   if isinstance(cost, (list, tuple)):
     cost = cost[0]
-  return float(cost.get("flops", 0.0))
+  return float(cost.get("flops", 0.0)) * devices
 
 
 def matmul_peak(n: int = 2048, reps: int = 10) -> float:
@@ -120,7 +125,7 @@ class _Variant:
     t0 = time.perf_counter()
     self.compiled = self.step_fn.lower(self.state, self.batch, jax.random.key(0)).compile()
     self.compile_s = time.perf_counter() - t0
-    self.flops = _flops(self.compiled)
+    self.flops = _flops(self.compiled, self.mesh.size)
     self.step(jax.random.key(1))  # warm-up
 
   def step(self, key, batch=None) -> float:
@@ -249,7 +254,7 @@ def profile(v: _Variant, reps: int) -> dict:
 
   def timed(part, f, *args):
     out[part] = _time(f, *args, reps=reps)
-    flops[part] = _flops(f.lower(*args).compile())
+    flops[part] = _flops(f.lower(*args).compile(), v.mesh.size)
   for modality in spec.modalities:
     x = data(host[modality].reshape((rows,) + host[modality].shape[2:]))
     avail = data(np.ones((rows,), bool))

@@ -78,3 +78,27 @@ def test_resnet18_conv_ops_times_the_three_convolutions():
   for op in ("fwd", "dx", "dk"):
     assert row[f"{op}_ms"] > 0
     assert row[f"{op}_gflops"] == pytest.approx(2 * macs / (row[f"{op}_ms"] / 1e3) / 1e9)
+
+
+def test_flops_of_a_sharded_program_count_every_device():
+  """bench._flops: XLA's cost analysis of an SPMD program is one device's share; summed over the devices it
+  is the dense 2*M*K*N of a matmul whose rows are split over 2 host devices (a subprocess, for the 2 devices)."""
+  import os
+  import subprocess
+  import sys
+  code = """
+import jax, jax.numpy as jnp
+from jax.sharding import NamedSharding, PartitionSpec as P
+from flexloc_jax import bench
+mesh = jax.make_mesh((2,), ('data',))
+a = jax.device_put(jnp.ones((256, 128)), NamedSharding(mesh, P('data')))
+b = jax.device_put(jnp.ones((128, 64)), NamedSharding(mesh, P()))
+compiled = jax.jit(lambda a, b: a @ b).lower(a, b).compile()
+print(bench._flops(compiled), bench._flops(compiled, mesh.size))
+"""
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "PYTHONPATH": root}
+  res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+  assert res.returncode == 0, res.stderr[-2000:]
+  one_device, total = (float(x) for x in res.stdout.split())
+  assert total == 2 * 256 * 128 * 64 and one_device == total / 2
