@@ -715,9 +715,11 @@ FINDINGS = """## What we found and changed
   weights, which this offline project cannot download; at cpu size the camera and depth backbones are instead
   pretrained alone on one training view, exactly as the radar and audio backbones are (`pretrain.modalities`),
   the same for every variant. The pretraining ablation removes all four.
-- **Speed fix that made the budget possible:** XLA's CPU backend runs a convolution's backward inside
-  `lax.cond` 15-20x slower than outside it, so convolutional encoders are no longer skipped for dropped
-  modalities (`model.skip_dropped_convs`, README Performance).
+- **Speed fix that made the budget possible:** XLA's CPU backend runs its own convolution's backward inside
+  `lax.cond` 15-20x slower than outside it, so dropped modalities' encoders are skipped only where that does not
+  apply (`model.skip_dropped_convs`, README Performance): at cpu size the SmallCNN's convolutions are matmuls
+  (`model.cnn_conv=patches`) and its dropped camera and depth encoders are skipped; the paper-size ResNets always
+  run.
 - **Evaluation bug found by the second attempt:** a cpu CLN model has no BatchNorm anywhere (its SmallCNN norms
   are conditional, the ViTs use LayerNorm); its checkpoints held an empty `batch_stats` that bin/evaluate's
   restore template lacked, so every CLN run failed to evaluate. Fixed in `models.init_variables` (test in
@@ -748,10 +750,23 @@ FINDINGS = """## What we found and changed
   --config.pretrain.steps=200 --config.train.cln_lr_scale=S` for S = 1, 10, 30 (its final `test` line). Every
   CLN and CondConv+CLN run here was trained with it; the Headline and the Training length section give the
   effect. Every row at 3x the steps does not fit this machine's time budget.
+- **Tried for CLN and not adopted:** PoseExpand's output layer initialised at zero, so that every conditional
+  norm starts as the plain one (`model.pose_expand_zero_init=True`, off by default). Seeds 1 and 2 at the plan's
+  steps gave 137.8 and 117.9 cm on the test views, against 113.7 and 127.1 without it in the previous
+  reproduction: no better on average, and no smaller spread. Command: `bin/train --config=configs/cln.py:cpu
+  --config.seed=K --config.train.num_steps=500 --config.pretrain.steps=200
+  --config.model.pose_expand_zero_init=True` (its final `test` line), with bin/reproduce's child environment
+  (single-threaded XLA, one host device).
+- **Left alone, the same for every variant:** the depth backbone's pretraining does not leave the constant
+  prediction in its 200 steps (each run's `pretrain/depth step 200/200` line in its train.log, where the camera's
+  is ~10 cm): at 48x64 the car is a few pixels of small depth contrast. The depth SmallCNN learns only in the
+  main training, and the radar and audio backbones reach 30-60 and 110-125 cm in pretraining.
 - **Speed (issue 9), all runs retrained:** the SmallCNN's convolutions run as shifted views plus one matmul
   (`model.cnn_conv=patches`, the same weights as XLA's convolution; `bin/bench` reports `conv_impl`), which
   made the training steps faster; the runs without the dropout table skip bin/evaluate's modality-subset
-  passes (`--nosubsets`). All 27 runs were trained in one invocation at one commit.
+  passes (`--nosubsets`). Every run of the plan was trained in one invocation at one commit (the header says
+  which); the two training-length rows are opt-in (`--steps-study`) and, when present, come from a second
+  invocation.
 - Baselines were never weakened: every variant shares the backbones, pretraining, steps and head start; the
   late-fusion local mean range was widened earlier so that it can reach the car from every node."""
 
