@@ -328,12 +328,12 @@ def profile(v: _Variant, reps: int) -> dict:
   return out
 
 
-def conv_under_cond(v: _Variant, reps: int) -> dict:
-  """The camera backbone's fwd + bwd on the step's camera images (B*N of them), plain and inside `lax.cond`
-  (XLA's CPU backend runs the convolutions' backward inside a conditional far slower)."""
+def conv_under_cond(v: _Variant, reps: int, images: int | None = None) -> dict:
+  """The camera backbone's fwd + bwd on `images` camera images (default the step's B*N), plain and inside
+  `lax.cond` (XLA's CPU backend runs its own convolutions' backward inside a conditional far slower)."""
   cfg, spec = v.cfg, v.model.spec
-  b, n = BATCH[cfg.size], cfg.data.num_nodes
-  x = jnp.ones((b * n, *cfg.data.camera_hw, 3), jnp.float32)
+  images = BATCH[cfg.size] * cfg.data.num_nodes if images is None else images
+  x = jnp.ones((images, *cfg.data.camera_hw, 3), jnp.float32)
   mdl = models.make_backbone(spec, "camera")
   variables = jax.jit(lambda k: mdl.init(k, x, train=False))(jax.random.key(0))
 
@@ -346,7 +346,7 @@ def conv_under_cond(v: _Variant, reps: int) -> dict:
   plain = _time(jax.jit(grad), variables["params"], x, reps=reps)
   under = _time(jax.jit(lambda p, x: jax.lax.cond(x[0, 0, 0, 0] > -1, grad, zeros, p, x)), variables["params"], x,
                 reps=reps)
-  return {"backbone": spec.image_backbone, "images": b * n, "plain_s": plain, "under_cond_s": under,
+  return {"backbone": spec.image_backbone, "images": images, "plain_s": plain, "under_cond_s": under,
           "ratio": under / plain}
 
 
@@ -513,7 +513,9 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
       res["profile"] = {"condconv": profile(condconv, reps=5 if size == "cpu" else 2),
                         "condconv_full_step_s": res["train"]["condconv"]["full_step_s"]}
       log(f"{size}: image backbone under lax.cond")
-      res["conv_under_cond"] = conv_under_cond(condconv, reps=3 if size == "cpu" else 1)
+      # Paper size: the 3 images of one sample (under lax.cond its 12 took ~3 min a call).
+      res["conv_under_cond"] = conv_under_cond(condconv, reps=3 if size == "cpu" else 1,
+                                               images=None if size == "cpu" else condconv.cfg.data.num_nodes)
       if condconv.model.spec.image_backbone == "cnn":
         res["conv_impl"] = conv_impl(condconv, reps=7)
         log(f"{size}: skipping dropped convolutional encoders")
