@@ -600,7 +600,8 @@ def _training_length(rows: dict) -> dict:
 
 
 def compare(a: dict, b: dict) -> dict:
-  """A against B (view averages, mean +- std over seeds): improvement in % of B, beyond the seed spread?"""
+  """A against B (view averages, mean +- std over seeds): improvement in % of B; is the gap, better or worse,
+  beyond the seed spread?"""
   if not a or not b or a["average"]["mean"] is None or b["average"]["mean"] is None:
     return {"available": False}
   ma, mb = a["average"]["mean"], b["average"]["mean"]
@@ -608,7 +609,7 @@ def compare(a: dict, b: dict) -> dict:
   spread = None if sa is None or sb is None else sa + sb
   return {"available": True, "a_cm": ma, "b_cm": mb, "improvement_pct": 100.0 * (mb - ma) / mb,
           "gap_cm": mb - ma, "spread_cm": spread,
-          "beyond_spread": None if spread is None else bool(mb - ma > spread)}
+          "beyond_spread": None if spread is None else bool(abs(mb - ma) > spread)}  # either direction
 
 
 def _paper_pct(a: str, b: str) -> Optional[float]:

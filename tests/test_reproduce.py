@@ -98,6 +98,9 @@ def test_compare_and_spread():
   assert c["improvement_pct"] == pytest.approx(50.0) and c["beyond_spread"] is True
   c = reproduce.compare(a, {"average": {"mean": 12.0, "std": 1.5}})
   assert c["beyond_spread"] is False
+  c = reproduce.compare(b, a)  # worse by 10 cm, spread 3 cm: separated, in the worse direction
+  assert c["beyond_spread"] is True and c["gap_cm"] == pytest.approx(-10.0)
+  assert "worse by more than the seed spread" in reproduce._verdict(c, "cln", "early")
   assert reproduce.compare(a, {"average": {"mean": 12.0, "std": None}})["beyond_spread"] is None
   assert reproduce._paper_pct("condconv", "early") == pytest.approx(46.84, abs=0.01)
   assert reproduce._paper_pct("cln", "early") == pytest.approx(17.94, abs=0.01)
