@@ -252,9 +252,10 @@ def profile(v: _Variant, reps: int) -> dict:
   out, flops = {}, {}
   grad = lambda loss: jax.jit(jax.grad(loss))
 
-  def timed(part, f, *args):
-    out[part] = _time(f, *args, reps=reps)
-    flops[part] = _flops(f.lower(*args).compile(), v.mesh.size)
+  def timed(part, f, *args):  # compiled once: timed, and its cost analysis read
+    compiled = f.lower(*args).compile()
+    out[part] = _time(compiled, *args, reps=reps)
+    flops[part] = _flops(compiled, v.mesh.size)
   for modality in spec.modalities:
     x = data(host[modality].reshape((rows,) + host[modality].shape[2:]))
     avail = data(np.ones((rows,), bool))

@@ -1082,8 +1082,9 @@ def reproduce(out: str, size: str = "cpu", seeds: Optional[int] = None, quick: b
   data_root = os.path.abspath(data_root) if data_root else None
   runs = make_plan(out, size, seeds, quick, steps, pretrain_steps, variants, data_root, steps_study)
   # The report also covers the opt-in rows that an earlier --steps_study invocation finished.
+  planned = {r.name for r in runs}
   report_runs = runs + [r for r in make_plan(out, size, seeds, quick, steps, pretrain_steps, variants, data_root, True)
-                        if r.row.opt_in and r.name not in {x.name for x in runs} and run_finished(r)]
+                        if r.row.opt_in and r.name not in planned and run_finished(r)]
   os.makedirs(out, exist_ok=True)
   outcome = {"runs": {}, "data_wall_s": 0.0}
   if not report_only:
