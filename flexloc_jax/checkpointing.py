@@ -245,6 +245,10 @@ class Checkpoints:
   def save(self, step: int, model, opt, data: dict, meta: dict, *, best: bool = False) -> None:
     """Saves the latest checkpoint at `step` (and the best one when `best`); blocks until written and sealed
     by its manifest."""
+    if jax.process_count() == 1:
+      # One process holds every array whole: one bulk device-to-host copy. Orbax's own per-array, per-replica
+      # transfer traces and dispatches a slice per leaf (~3 s per save of the tiny model, most of a short run).
+      model, opt = jax.device_get((model, opt))
     self._save_one("latest", step, model, opt, data, meta)
     if best:
       self._save_one("best", step, model, opt, data, meta)
