@@ -181,7 +181,13 @@ class Run:
 
   def eval_command(self, split: str) -> list:
     return [sys.executable, os.path.join(ROOT, "bin", "evaluate"), f"--workdir={self.workdir}",
-            f"--out={self.eval_dir(split)}", f"--split={split}"] + ([] if self.row.subsets else ["--nosubsets"])
+            f"--out={self.eval_dir(split)}", f"--split={split}"] + ([] if self.row.subsets else ["--nosubsets"]) + (
+                [] if self.has_summary(split) else ["--nosummary"])
+
+  def has_summary(self, split: str) -> bool:
+    """Params and MACs depend on the variant's config alone: the overhead table needs them once per main row,
+    from its first seed's test evaluation (two compilations, ~10 s a run on one core, saved elsewhere)."""
+    return split == "test" and self.row.study == "main" and self.seed == 0
 
 
 def _flag_value(v) -> str:

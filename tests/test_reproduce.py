@@ -82,6 +82,10 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   assert "--config.data.train_views=(0,)" in cmd and "--config.train.num_steps=7" in cmd
   assert "--config.train.eval_every=7" in cmd  # the one-view model: no model selection on unseen views
   assert one_view.row.splits == ("test", "heldout")
+  # Params / MACs (summary.json) once per main row: its first seed's test evaluation; the others skip it.
+  assert all("--nosummary" in one_view.eval_command(s) for s in one_view.row.splits)
+  main = reproduce.make_plan(str(tmp_path), "cpu", 2, quick=False, variants=["cln"])
+  assert ["--nosummary" in r.eval_command("test") for r in main] == [False, True]
   assert one_view.workdir == str(tmp_path / "runs" / "early-1view-seed0")
   with pytest.raises(ValueError, match="unknown nope"):
     reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["nope"])
