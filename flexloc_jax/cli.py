@@ -59,6 +59,8 @@ def _parse_flags(argv):
 
 def run(main, required=()):
   """absl `app.run(main)` with `required` flags marked and user errors reported on one line."""
+  from flexloc_jax import malloc
+  malloc.tune()  # before the XLA runtime starts its threads: step buffers stay mapped (flexloc_jax/malloc.py)
   for name in required:
     flags.mark_flag_as_required(name)
   # jax logs an INFO line for every accelerator plugin it does not find; not news for a CPU user.

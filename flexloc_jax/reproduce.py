@@ -771,8 +771,10 @@ FINDINGS = """## What we found and changed
 - **Speed (issue 9), all runs retrained:** the SmallCNN's convolutions run as shifted views plus one matmul
   (`model.cnn_conv=patches`, the same weights as XLA's convolution; `bin/bench` reports `conv_impl`), which
   made the training steps faster; the runs without the dropout table skip bin/evaluate's modality-subset
-  passes (`--nosubsets`). Every run of the plan was trained in one invocation at one commit (the header says
-  which); the two training-length rows are opt-in (`--steps-study`) and, when present, come from a second
+  passes (`--nosubsets`), and every process keeps XLA's per-step scratch memory mapped between steps
+  (`flexloc_jax/malloc.py`, a glibc malloc setting: the same losses bit for bit, ~1.6x the single-threaded
+  step rate, README Performance). Every run of the plan was trained in one invocation at one commit (the
+  header says which); the two training-length rows are opt-in (`--steps-study`) and, when present, come from a second
   invocation.
 - Baselines were never weakened: every variant shares the backbones, pretraining, steps and head start; the
   late-fusion local mean range was widened earlier so that it can reach the car from every node."""
