@@ -19,7 +19,8 @@ from flexloc_jax import checkpointing, models, train
 
 
 @pytest.mark.parametrize("hook, stop_step, needle", [
-    ({"fault_nan_step": 5}, 5, "step 5: non-finite loss (nan)"),
+    # slow: tests/test_train.py::test_nan_loss_stops_and_keeps_last_good_checkpoint covers a NaN loss by default.
+    pytest.param({"fault_nan_step": 5}, 5, "step 5: non-finite loss (nan)", marks=pytest.mark.slow),
     ({"fault_grad_scale_step": 3}, 3, "step 3: exploding gradients (global norm"),
 ])
 def test_numerical_fault_stops_and_keeps_last_good_checkpoint(tiny_root, reference, tmp_path, hook, stop_step,

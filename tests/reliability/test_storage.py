@@ -95,7 +95,8 @@ def _flip(path: str, count: int = 8) -> None:
     fh.write(data)
 
 
-@pytest.mark.parametrize("damage", ["flipped bytes", "missing file"])
+# "missing file" is slow (~40 s): the same fallback path as "flipped bytes", which runs by default.
+@pytest.mark.parametrize("damage", ["flipped bytes", pytest.param("missing file", marks=pytest.mark.slow)])
 def test_corrupt_latest_checkpoint_falls_back_and_says_so(tiny_root, reference, copy_of, capfd, damage):
   workdir = copy_of(reference)
   step_dir = os.path.join(workdir, "checkpoints", "8")
