@@ -34,21 +34,30 @@ M_ARENA_MAX = -8
 _applied: bool | None = None
 
 
+def glibc():
+  """This process's C library when it is glibc (other C libraries' mallopt, if any, means something else)."""
+  if not sys.platform.startswith("linux"):
+    return None
+  try:
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    libc.gnu_get_libc_version, libc.mallopt  # noqa: B018 (AttributeError off glibc)
+    return libc
+  except (OSError, AttributeError):
+    return None
+
+
 def tune() -> bool:
   """Applies the settings above once per process; returns whether they are in force."""
   global _applied
   if _applied is not None:
     return _applied
   _applied = False
-  if (os.environ.get("FLEXLOC_MALLOC", "") == "default" or "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", "")
-      or not sys.platform.startswith("linux")):
+  libc = None
+  if os.environ.get("FLEXLOC_MALLOC", "") != "default" and "glibc.malloc" not in os.environ.get("GLIBC_TUNABLES", ""):
+    libc = glibc()
+  if libc is None:
     return False
-  try:
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-    libc.gnu_get_libc_version  # glibc only: other C libraries' mallopt (if any) means something else
-    mallopt = libc.mallopt
-  except (OSError, AttributeError):
-    return False
+  mallopt = libc.mallopt
   mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
   # mallopt returns 1 on success. A trim threshold of -1 (SIZE_MAX once glibc converts it) disables trimming.
   _applied = all(mallopt(param, value) == 1 for param, value in

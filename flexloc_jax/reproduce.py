@@ -180,9 +180,9 @@ class Run:
     return os.path.join(self.workdir, f"eval-{split}")
 
   def eval_command(self, split: str) -> list:
-    return [sys.executable, os.path.join(ROOT, "bin", "evaluate"), f"--workdir={self.workdir}",
-            f"--out={self.eval_dir(split)}", f"--split={split}"] + ([] if self.row.subsets else ["--nosubsets"]) + (
-                [] if self.has_summary(split) else ["--nosummary"])
+    return ([sys.executable, os.path.join(ROOT, "bin", "evaluate"), f"--workdir={self.workdir}",
+             f"--out={self.eval_dir(split)}", f"--split={split}"]
+            + ([] if self.row.subsets else ["--nosubsets"]) + ([] if self.has_summary(split) else ["--nosummary"]))
 
   def has_summary(self, split: str) -> bool:
     """Params and MACs depend on the variant's config alone: the overhead table needs them once per main row,
@@ -774,8 +774,8 @@ FINDINGS = """## What we found and changed
   passes (`--nosubsets`), and every process keeps XLA's per-step scratch memory mapped between steps
   (`flexloc_jax/malloc.py`, a glibc malloc setting: the same losses bit for bit, ~1.6x the single-threaded
   step rate, README Performance). Every run of the plan was trained in one invocation at one commit (the
-  header says which); the two training-length rows are opt-in (`--steps-study`) and, when present, come from a second
-  invocation.
+  header says which); the two training-length rows are opt-in (`--steps-study`) and, when present, come from
+  a second invocation.
 - Baselines were never weakened: every variant shares the backbones, pretraining, steps and head start; the
   late-fusion local mean range was widened earlier so that it can reach the car from every node."""
 

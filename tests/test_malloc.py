@@ -1,5 +1,4 @@
 """flexloc_jax.malloc: a large block freed and allocated again (XLA's per-step scratch) is not faulted in anew."""
-import ctypes
 import os
 import subprocess
 import sys
@@ -44,15 +43,7 @@ def _probe(**env):
   return bool(tuned), faults
 
 
-def _glibc():
-  try:
-    ctypes.CDLL("libc.so.6").gnu_get_libc_version
-    return sys.platform.startswith("linux")
-  except (OSError, AttributeError):
-    return False
-
-
-@pytest.mark.skipif(not _glibc(), reason="glibc malloc only")
+@pytest.mark.skipif(malloc.glibc() is None, reason="glibc malloc only")
 def test_tuned_malloc_reuses_a_freed_large_block():
   tuned, faults = _probe(FLEXLOC_MALLOC="")
   plain_tuned, plain_faults = _probe(FLEXLOC_MALLOC="default")
