@@ -21,15 +21,16 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              inside `lax.cond` (why convolutional encoders are not skipped: ModelSpec.skips)
   S.conv_impl                (SmallCNN sizes) the camera backbone's fwd + bwd with XLA's convolution and with
                              `patch_conv` (model.cnn_conv), same weights, interleaved
-  S.skip_convs               (SmallCNN sizes) condconv step time running dropped conv encoders against skipping
-                             them (model.skip_dropped_convs), same dropout draws, stepped in turn
+  S.skip_convs               condconv step time running dropped conv encoders (SmallCNN, ResNet) against
+                             skipping them (model.skip_dropped_convs), same dropout draws, stepped in turn
   pipeline.batches_per_s     BatchIterator (cpu dataset, train split) against train_consumes_batches_per_s
   peak_rss_mb                peak resident memory of this process (it ran all the train steps above)
   peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours (batch sharded
                              over the host devices, as the train step) / torch 2.13 CPU, when torch is
                              installed (`pip install -e '.[torch]'`); also unsharded (`..._one_device`)
   peer.conv_ops              XLA's forward, input-gradient and filter-gradient convolution of each ResNet-18
-                             layer alone: ms and achieved GFLOP/s (against matmul_peak_flops)
+                             layer alone: ms and achieved GFLOP/s (against matmul_peak_flops); `dk_patches`
+                             is the filter gradient as ResNet18 computes it (`conv_patch_grad`, a matmul)
 
 A benchmark prints figures; nothing here passes or fails. Medians resist the other jobs of a shared machine.
 """
@@ -46,9 +47,11 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import AxisType
 
 from flexloc_jax import config as config_lib
 from flexloc_jax import models, sharding, train
+from flexloc_jax.nn.backbones import conv_patch_grad
 
 VARIANTS = {"early": "none", "condconv": "condconv", "cln": "cln", "late": "late"}
 BATCH = {"tiny": 4, "cpu": 32, "paper": 4}  # train batch per size (paper: a small batch on a CPU)
@@ -434,7 +437,9 @@ def resnet18_conv_ops(mesh, reps: int = 5, convs=RESNET18_CONVS) -> dict:
     dy = jax.device_put(np.ones(y.shape, np.float32), batch_sh)
     ops = {"fwd": jax.jit(conv),
            "dx": jax.jit(lambda x, kern, dy, conv=conv: jax.vjp(lambda x: conv(x, kern), x)[1](dy)[0]),
-           "dk": jax.jit(lambda x, kern, dy, conv=conv: jax.vjp(lambda kern: conv(x, kern), kern)[1](dy)[0])}
+           "dk": jax.jit(lambda x, kern, dy, conv=conv: jax.vjp(lambda kern: conv(x, kern), kern)[1](dy)[0]),
+           "dk_patches": jax.jit(lambda x, kern, dy, s=s, p=p: jax.vjp(
+               lambda kern: conv_patch_grad(x, kern, s, p), kern)[1](dy)[0])}
     flops = 2.0 * y.size * k * k * c
     row = {}
     for op, f in ops.items():
@@ -450,7 +455,9 @@ def bench_peer(reps: int = 5) -> dict:
   squared features): ours under XLA against torch's CPU path, interleaved, median step-time ratio.
 
   `resnet18_ours_over_torch` runs ours as the train step does, the batch sharded over the default mesh (one
-  XLA host device per core); `..._one_device` is the same program unsharded, on the first device."""
+  XLA host device per core); `..._one_device` is the same program unsharded, on the first device;
+  `..._xla_filter_grad` is the sharded one with XLA's own filter-gradient convolutions (`conv='xla'`, what
+  ResNet18 ran before `conv_patch_grad`)."""
   try:
     import torch
   except ImportError:
@@ -458,19 +465,21 @@ def bench_peer(reps: int = 5) -> dict:
   from flexloc_jax.nn.backbones import ResNet18
   from flexloc_jax.torch_resnet import TorchResNet18
   x = np.random.default_rng(0).random((4, 270, 480, 3), np.float32)
-  module = ResNet18(64)
-  variables = module.init(jax.random.key(0), jnp.asarray(x[:1]), train=False)
+  variables = ResNet18(64).init(jax.random.key(0), jnp.asarray(x[:1]), train=False)
 
-  def loss(p, x):
-    y, _ = module.apply({**variables, "params": p}, x, train=True, mutable=["batch_stats"])
-    return jnp.sum(y ** 2)
-  mesh = jax.make_mesh((len(jax.devices()),), ("data",))
-  ours = jax.jit(jax.grad(loss))
-  args = {"sharded": (jax.device_put(variables["params"], sharding.replicated(mesh)),
-                      jax.device_put(x, sharding.batch_sharding(mesh))),
-          "one_device": (variables["params"], jnp.asarray(x))}
-  for a in args.values():
-    _block(ours(*a))
+  def grad_fn(module):
+    def loss(p, x):
+      y, _ = module.apply({**variables, "params": p}, x, train=True, mutable=["batch_stats"])
+      return jnp.sum(y ** 2)
+    return jax.jit(jax.grad(loss))
+  mesh = jax.make_mesh((len(jax.devices()),), ("data",), axis_types=(AxisType.Auto,))  # as sharding.make_mesh
+  ours, ours_xla = grad_fn(ResNet18(64)), grad_fn(ResNet18(64, conv="xla"))
+  sharded = (jax.device_put(variables["params"], sharding.replicated(mesh)),
+             jax.device_put(x, sharding.batch_sharding(mesh)))
+  runs = {"sharded": (ours, sharded), "one_device": (ours, (variables["params"], jnp.asarray(x))),
+          "xla_filter_grad": (ours_xla, sharded)}
+  for f, a in runs.values():
+    _block(f(*a))
   tm = TorchResNet18()
   tm.train()
   xt = torch.from_numpy(x.transpose(0, 3, 1, 2).copy())
@@ -479,18 +488,19 @@ def bench_peer(reps: int = 5) -> dict:
     tm.zero_grad(set_to_none=True)
     (tm.features(xt) ** 2).sum().backward()
   torch_step()
-  times = {"sharded": [], "one_device": [], "torch": []}
+  times = {**{k: [] for k in runs}, "torch": []}
   for _ in range(reps):
-    for key, a in args.items():
+    for key, (f, a) in runs.items():
       t0 = time.perf_counter()
-      _block(ours(*a))
+      _block(f(*a))
       times[key].append(time.perf_counter() - t0)
     t0 = time.perf_counter()
     torch_step()
     times["torch"].append(time.perf_counter() - t0)
-  o, o1, t = (float(np.median(times[k])) for k in ("sharded", "one_device", "torch"))
-  return {"resnet18_ours_over_torch": o / t, "resnet18_ours_over_torch_one_device": o1 / t, "ours_s": o,
-          "ours_one_device_s": o1, "torch_s": t, "torch_version": torch.__version__,
+  o, o1, ox, t = (float(np.median(times[k])) for k in ("sharded", "one_device", "xla_filter_grad", "torch"))
+  return {"resnet18_ours_over_torch": o / t, "resnet18_ours_over_torch_one_device": o1 / t,
+          "resnet18_ours_over_torch_xla_filter_grad": ox / t, "ours_s": o, "ours_one_device_s": o1,
+          "ours_xla_filter_grad_s": ox, "torch_s": t, "torch_version": torch.__version__,
           "torch_threads": torch.get_num_threads(), "devices": len(jax.devices()), "batch": 4,
           "input": [3, 270, 480], "conv_ops": resnet18_conv_ops(mesh)}
 
@@ -519,8 +529,9 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
                                                images=None if size == "cpu" else condconv.cfg.data.num_nodes)
       if condconv.model.spec.image_backbone == "cnn":
         res["conv_impl"] = conv_impl(condconv, reps=7)
+      if condconv.model.spec.image_backbone != "vit":
         log(f"{size}: skipping dropped convolutional encoders")
-        res["skip_convs"] = skip_convs(size)
+        res["skip_convs"] = skip_convs(size, steps=24 if size == "cpu" else 8)
     out[size] = res
     del condconv  # free this size's compiled steps and states before the next size
   if pipeline_check and "cpu" in sizes:

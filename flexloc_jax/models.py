@@ -60,6 +60,7 @@ class ModelSpec:
   radar_hw: Sequence[int] = (256, 16)
   resnet_width: int = 64
   resnet_frozen_stages: int = 2
+  resnet_conv: str = "xla_patch_grad"  # ResNet18's convolution (nn/backbones.py CONV_IMPLS; same weights)
   vit: TransformerSpec = TransformerSpec()
   audio_pos_len: int = 65
   radar_patch: Sequence[int] = (16, 4)
@@ -98,9 +99,12 @@ class ModelSpec:
   def skips(self, modality: str) -> bool:
     """True when a batch without `modality` skips its encoder (`skip_if_absent`). Convolutional backbones
     skip only with `skip_dropped_convs`: under XLA's CPU backend its own convolution's backward inside a
-    conditional runs 15-20x slower than outside it (measured fwd+bwd at cpu shapes, 96 images: SmallCNN
-    96 ms -> 1962 ms, ResNet-18 width 16 311 ms -> 4533 ms), far more than the half of the steps it saves.
-    The SmallCNN's `patch_conv` (a matmul) is not affected, so the cpu config turns it on there."""
+    conditional runs 7-16x slower than outside it (measured fwd+bwd at cpu shapes, 96 images: SmallCNN
+    96 ms -> 1962 ms, ResNet-18 width 16 311 ms -> 4533 ms; paper-size ResNet-18, 3 images, 1.7 s -> 27 s),
+    far more than the half of the steps it saves. The slow op is the filter gradient: the SmallCNN's
+    `patch_conv` (a matmul) is not affected (1.05x) and the ResNet's `conv_patch_grad` (XLA's convolution,
+    its filter gradient a matmul) barely (1.26x, 12 paper-size images over 2 devices), so the configs turn
+    it on for those (config.py)."""
     return self.skip_dropped and (self.token_backbone(modality) or self.skip_dropped_convs)
 
   def num_cln_layers(self, modality: str) -> int:
@@ -136,8 +140,9 @@ class ModelSpec:
       raise ValueError(f"config.model.image_backbone: {m.image_backbone!r}; expected one of {IMAGE_BACKBONES}")
     if m.cnn_norm not in CNN_NORMS:
       raise ValueError(f"config.model.cnn_norm: {m.cnn_norm!r}; expected one of {CNN_NORMS}")
-    if m.cnn_conv not in CONV_IMPLS:
-      raise ValueError(f"config.model.cnn_conv: {m.cnn_conv!r}; expected one of {CONV_IMPLS}")
+    for key in ("cnn_conv", "resnet_conv"):
+      if m[key] not in CONV_IMPLS:
+        raise ValueError(f"config.model.{key}: {m[key]!r}; expected one of {CONV_IMPLS}")
     d = config.data
     if m.image_backbone == "vit":
       for name, hw in (("camera_hw", d.camera_hw), ("depth_hw", d.depth_hw)):
@@ -159,7 +164,8 @@ class ModelSpec:
                camera_hw=tuple(d.camera_hw),
                depth_hw=tuple(d.depth_hw), radar_hw=tuple(d.radar_hw), skip_dropped=bool(m.skip_dropped),
                skip_dropped_convs=bool(m.skip_dropped_convs),
-               resnet_width=m.resnet_width, resnet_frozen_stages=m.resnet_frozen_stages, vit=vit,
+               resnet_width=m.resnet_width, resnet_frozen_stages=m.resnet_frozen_stages,
+               resnet_conv=m.resnet_conv, vit=vit,
                audio_pos_len=m.audio_pos_len, radar_patch=tuple(m.radar_patch), audio_window=m.audio_window,
                audio_hop=m.audio_hop, adapter_hidden=m.adapter_hidden, token_dim=m.token_dim, fusion=fusion,
                num_kernels=m.num_kernels, kernel_size=m.kernel_size, hyper_hidden=tuple(m.hyper_hidden),
@@ -193,7 +199,7 @@ def make_backbone(spec: ModelSpec, modality: str) -> nn.Module:
                       embed_norm=spec.image_vit_embed_norm, out_norm=spec.image_vit_out_norm, name=name)
     if spec.image_backbone == "cnn":
       return SmallCNN(spec.cnn_widths, spec.cnn_features, spec.cnn_norm, spec.cnn_conv, name=name)
-    return ResNet18(spec.resnet_width, name=name)
+    return ResNet18(spec.resnet_width, conv=spec.resnet_conv, name=name)
   if modality == "radar":
     # pos_len = patches + 1: 65 at the reference's 256x16 map and 16x4 patches.
     return RadarViT(dataclasses.replace(spec.vit, pos_len=_tokens(spec.radar_hw, spec.radar_patch) + 1),

@@ -75,7 +75,7 @@ def test_resnet18_conv_ops_times_the_three_convolutions():
   out = bench.resnet18_conv_ops(mesh, reps=1, convs=(("small", 9, 11, 3, 4, 3, 2),))
   row = out["small"]
   macs = 5 * 6 * 9 * 3 * 4 * 4  # output 5x6 (stride 2, pad 1) x kernel taps x Cin x Cout x batch 4
-  for op in ("fwd", "dx", "dk"):
+  for op in ("fwd", "dx", "dk", "dk_patches"):
     assert row[f"{op}_ms"] > 0
     assert row[f"{op}_gflops"] == pytest.approx(2 * macs / (row[f"{op}_ms"] / 1e3) / 1e9)
 

@@ -311,6 +311,64 @@ def test_small_cnn_matches_numpy(norm, conv, conditioned):
   assert out.shape == (3, 5)
 
 
+@pytest.mark.parametrize("shape,kernel,stride", [((2, 9, 13, 3), 7, 2), ((2, 8, 8, 5), 3, 1), ((1, 7, 6, 4), 1, 2),
+                                                 ((3, 10, 11, 4), 3, 2)])
+def test_conv_patch_grad_matches_numpy(shape, kernel, stride):
+  """conv_patch_grad (XLA's convolution, filter gradient as a patch matmul): values and input gradient against
+  XLA's convolution at HIGHEST precision, the filter gradient against an explicit per-tap numpy sum, on the
+  ResNet's kernel/stride pairs (7x7/2, 3x3/1, 1x1/2, 3x3/2) at odd sizes; and a Conv2d of each impl gives
+  the same output from the same parameters."""
+  from flexloc_jax.nn.backbones import CONV_IMPLS, Conv2d, conv_patch_grad
+  rng = np.random.default_rng(2)
+  x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+  w = jnp.asarray(rng.normal(size=(kernel, kernel, shape[-1], 5)), jnp.float32)
+  pad = (kernel - 1) // 2
+
+  def ref(x, w):
+    return jax.lax.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                        precision=jax.lax.Precision.HIGHEST)
+  y = ref(x, w)
+  np.testing.assert_allclose(conv_patch_grad(x, w, stride, pad), y, rtol=1e-4, atol=1e-4)
+  g = rng.normal(size=y.shape)
+  dx, dk = jax.grad(lambda x, w: jnp.sum(conv_patch_grad(x, w, stride, pad) * g), (0, 1))(x, w)
+  np.testing.assert_allclose(dx, jax.grad(lambda x: jnp.sum(ref(x, w) * g))(x), rtol=1e-4, atol=1e-3)
+  xp = np.pad(np.asarray(x, np.float64), ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+  ho, wo = y.shape[1:3]
+  want = np.stack([np.stack([np.einsum("bhwc,bhwo->co", xp[:, i:i + stride * ho:stride, j:j + stride * wo:stride], g)
+                             for j in range(kernel)]) for i in range(kernel)])
+  np.testing.assert_allclose(dk, want, rtol=1e-4, atol=1e-3)
+  for impl in CONV_IMPLS:
+    conv = Conv2d(5, kernel, stride, impl)
+    np.testing.assert_allclose(conv.apply({"params": {"kernel": w}}, x), y, rtol=1e-4, atol=1e-4)
+  with pytest.raises(ValueError, match="conv impl 'nope'"):
+    Conv2d(5, kernel, stride, "nope").init(jax.random.key(0), x)
+
+
+def test_conv_patch_grad_with_the_batch_sharded_over_explicit_and_auto_meshes():
+  """conv_patch_grad's filter gradient contracts over the batch: with the batch split over 2 host devices (a
+  subprocess), on a mesh of Auto axes (the train step's) and of Explicit axes (jax.make_mesh's default), both
+  gradients equal the unsharded ones."""
+  code = """
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import AxisType, NamedSharding, PartitionSpec as P
+from flexloc_jax.nn.backbones import conv_patch_grad
+rng = np.random.default_rng(0)
+x, w = rng.normal(size=(4, 9, 10, 3)).astype(np.float32), rng.normal(size=(3, 3, 3, 5)).astype(np.float32)
+grad = jax.jit(jax.grad(lambda x, w: jnp.sum(conv_patch_grad(x, w, 2, 1) ** 2), (0, 1)))
+want = grad(x, w)
+for t in (AxisType.Auto, AxisType.Explicit):
+  mesh = jax.make_mesh((2,), ('data',), axis_types=(t,))
+  got = grad(jax.device_put(x, NamedSharding(mesh, P('data'))), jax.device_put(w, NamedSharding(mesh, P())))
+  for a, b in zip(got, want):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+print('ok')
+"""
+  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "PYTHONPATH": ROOT}
+  res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+  assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr[-2000:]
+
+
 @pytest.mark.parametrize("shape,kernel,stride", [((2, 9, 13, 3), 3, 2), ((2, 8, 8, 5), 3, 1), ((1, 7, 6, 4), 1, 2),
                                                  ((2, 11, 10, 2), 5, 2), ((3, 16, 24, 3), 3, 2)])
 def test_patch_conv_matches_lax_conv(shape, kernel, stride):

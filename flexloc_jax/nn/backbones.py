@@ -11,11 +11,13 @@ Every backbone maps one (sample, node) input to one feature vector; the model fo
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Optional, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax.sharding import AxisType, NamedSharding, PartitionSpec as P
 
 from flexloc_jax.nn.conditional import cond_affine, cond_norm
 from flexloc_jax.nn.layers import BatchNorm, Linear, layer_norm
@@ -25,13 +27,12 @@ from flexloc_jax.nn.transformer import TransformerEncoder
 _conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")  # jax: plain normal, like torch
 
 
-def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:
-  pad = (kernel - 1) // 2  # torch pads symmetrically; Flax 'SAME' would pad asymmetrically for stride 2.
-  return nn.Conv(features, (kernel, kernel), (stride, stride), padding=((pad, pad), (pad, pad)),
-                 use_bias=False, kernel_init=_conv_init, name=name)
+def _conv(features: int, kernel: int, stride: int, name: str, impl: str = "xla") -> nn.Module:
+  # torch pads symmetrically; Flax 'SAME' would pad asymmetrically for stride 2.
+  return Conv2d(features, kernel, stride, impl, name=name)
 
 
-CONV_IMPLS = ("patches", "xla")
+CONV_IMPLS = ("patches", "xla", "xla_patch_grad")
 
 
 def patch_conv(x: jax.Array, kernel: jax.Array, stride: int, pad: int) -> jax.Array:
@@ -47,31 +48,84 @@ def patch_conv(x: jax.Array, kernel: jax.Array, stride: int, pad: int) -> jax.Ar
     raise ValueError(f"patch_conv: expected x (B, H, W, {c}), got {x.shape}")
   b, h, w, _ = x.shape
   ho, wo = (h + 2 * pad - kh) // stride + 1, (w + 2 * pad - kw) // stride + 1
-  xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
-  views = [xp[:, i:i + stride * (ho - 1) + 1:stride, j:j + stride * (wo - 1) + 1:stride, :]
-           for i in range(kh) for j in range(kw)]
-  patches = jnp.concatenate(views, axis=-1) if len(views) > 1 else views[0]
+  patches = _patches(x, kh, kw, ho, wo, stride, pad)
   return jnp.dot(patches.reshape(b * ho * wo, kh * kw * c), kernel.reshape(kh * kw * c, o)).reshape(b, ho, wo, o)
 
 
-class PatchConv(nn.Module):
-  """Bias-free square convolution with torch's symmetric padding, computed by `patch_conv`. Its parameter is
-  `kernel` (k, k, C, O) with `_conv`'s init, so it is interchangeable with `_conv`'s nn.Conv (same weights)."""
+def _patches(x: jax.Array, kh: int, kw: int, ho: int, wo: int, stride: int, pad: int) -> jax.Array:
+  """The kh*kw shifted, strided views of x (B, H, W, C), zero-padded by `pad`, concatenated on the channel
+  axis in (i, j, c) order: (B, Ho, Wo, kh*kw*C)."""
+  xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+  views = [xp[:, i:i + stride * (ho - 1) + 1:stride, j:j + stride * (wo - 1) + 1:stride, :]
+           for i in range(kh) for j in range(kw)]
+  return jnp.concatenate(views, axis=-1) if len(views) > 1 else views[0]
+
+
+def _xla_conv(x, kernel, stride: int, pad: int):
+  return jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((pad, pad), (pad, pad)),
+                                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv_patch_grad(x: jax.Array, kernel: jax.Array, stride: int, pad: int) -> jax.Array:
+  """XLA's convolution (NHWC x HWIO, symmetric zero padding `pad`) whose filter gradient is one matmul.
+
+  Forward and input gradient are XLA's own convolutions; the kernel's gradient is patches(x)^T @ dy, the
+  patch matrix of `patch_conv` against the output gradient. On XLA's CPU backend the filter-gradient
+  convolution is the slow one of the three (bin/bench peer.conv_ops: ResNet-18's 7x7 stem ~4x slower than
+  the matmul), so this is what ResNet18 uses by default (`conv='xla_patch_grad'`). Same values and gradients
+  as `lax.conv_general_dilated` up to float rounding (tests/test_models.py).
+  """
+  return _xla_conv(x, kernel, stride, pad)
+
+
+def _conv_patch_grad_fwd(x, kernel, stride, pad):
+  return _xla_conv(x, kernel, stride, pad), (x, kernel)
+
+
+def _conv_patch_grad_bwd(stride, pad, res, dy):
+  x, kernel = res
+  kh, kw, c, o = kernel.shape
+  b, ho, wo, _ = dy.shape
+  dx = jax.vjp(lambda x: _xla_conv(x, kernel, stride, pad), x)[1](dy)[0]  # dropped by XLA when unused
+  patches = _patches(x, kh, kw, ho, wo, stride, pad).reshape(b * ho * wo, kh * kw * c)
+  # The contraction runs over the batch: with the batch sharded over a mesh of Explicit axes, jax needs the
+  # (replicated) output sharding spelled out; under Auto axes or no mesh XLA places it.
+  mesh = jax.typeof(patches).sharding.mesh
+  explicit = any(t == AxisType.Explicit for t in getattr(mesh, "axis_types", ()))
+  kw = {"out_sharding": NamedSharding(mesh, P())} if explicit else {}
+  dk = jnp.dot(patches.T, dy.reshape(b * ho * wo, o), **kw).reshape(kernel.shape).astype(kernel.dtype)
+  return dx, dk
+
+
+conv_patch_grad.defvjp(_conv_patch_grad_fwd, _conv_patch_grad_bwd)
+
+
+class Conv2d(nn.Module):
+  """Bias-free square convolution with torch's symmetric padding. `impl` picks how it is computed: 'xla'
+  (`lax.conv_general_dilated`), 'patches' (`patch_conv`, one matmul forward and backward) or
+  'xla_patch_grad' (`conv_patch_grad`, XLA's convolution with a matmul filter gradient). Its parameter is
+  `kernel` (k, k, C, O), torchvision's init, so every impl has the same weights as nn.Conv's."""
   features: int
   kernel_size: int
   stride: int
+  impl: str = "xla"
 
   @nn.compact
   def __call__(self, x):
+    if self.impl not in CONV_IMPLS:
+      raise ValueError(f"{self.name}: conv impl {self.impl!r}; expected one of {CONV_IMPLS}")
     k = self.kernel_size
     kernel = self.param("kernel", _conv_init, (k, k, x.shape[-1], self.features))
-    return patch_conv(x, kernel, self.stride, (k - 1) // 2)
+    fn = {"xla": _xla_conv, "patches": patch_conv, "xla_patch_grad": conv_patch_grad}[self.impl]
+    return fn(x, kernel, self.stride, (k - 1) // 2)
 
 
 class BasicBlock(nn.Module):
   """ResNet basic block; bn1/bn2 are BatchNorm, or CLN when `cln_pairs` (two (B, 2) arrays) is given."""
   features: int
   stride: int = 1
+  conv: str = "xla_patch_grad"
 
   @nn.compact
   def __call__(self, x, *, train: bool, cln_pairs=None, sample_weight=None):
@@ -80,10 +134,10 @@ class BasicBlock(nn.Module):
         return cond_norm(y, cln_pairs[i], num_axes=3)  # per sample over (H, W, C), scalar affine
       return BatchNorm(name=f"bn{i + 1}")(y, train, sample_weight)
 
-    y = nn.relu(norm(_conv(self.features, 3, self.stride, "conv1")(x), 0))
-    y = norm(_conv(self.features, 3, 1, "conv2")(y), 1)
+    y = nn.relu(norm(_conv(self.features, 3, self.stride, "conv1", self.conv)(x), 0))
+    y = norm(_conv(self.features, 3, 1, "conv2", self.conv)(y), 1)
     if self.stride != 1 or x.shape[-1] != self.features:
-      x = _conv(self.features, 1, self.stride, "downsample_conv")(x)
+      x = _conv(self.features, 1, self.stride, "downsample_conv", self.conv)(x)
       x = BatchNorm(name="downsample_bn")(x, train, sample_weight)  # kept as BatchNorm under CLN, as the reference
     return nn.relu(x + y)
 
@@ -93,16 +147,18 @@ class ResNet18(nn.Module):
 
   `width` is the stem width (64 in torchvision); the stages are width x (1, 2, 4, 8). With `cln` (B, 16, 2)
   every block's bn1/bn2 is a conditional norm (FlexLoc-light); the stem BN and the downsample BNs stay
-  BatchNorm. `sample_weight` (B,) keeps masked rows out of the BatchNorm statistics.
+  BatchNorm. `sample_weight` (B,) keeps masked rows out of the BatchNorm statistics. `conv` is the
+  convolutions' `Conv2d` impl; the default computes the filter gradients as matmuls (`conv_patch_grad`).
   """
   width: int = 64
   stage_sizes: Sequence[int] = (2, 2, 2, 2)
+  conv: str = "xla_patch_grad"
 
   NUM_CLN_LAYERS = 16  # 8 blocks x (bn1, bn2)
 
   @nn.compact
   def __call__(self, x, *, train: bool, cln: Optional[jax.Array] = None, sample_weight=None):
-    x = _conv(self.width, 7, 2, "conv1")(x)                          # (B, H/2, W/2, w)
+    x = _conv(self.width, 7, 2, "conv1", self.conv)(x)              # (B, H/2, W/2, w)
     x = nn.relu(BatchNorm(name="bn1")(x, train, sample_weight))
     x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))     # (B, H/4, W/4, w)
     layer = 0
@@ -110,7 +166,7 @@ class ResNet18(nn.Module):
       for j in range(blocks):
         pairs = None if cln is None else (cln[:, layer], cln[:, layer + 1])
         layer += 2
-        x = BasicBlock(self.width * 2 ** stage, 2 if (j == 0 and stage > 0) else 1,
+        x = BasicBlock(self.width * 2 ** stage, 2 if (j == 0 and stage > 0) else 1, self.conv,
                        name=f"layer{stage + 1}_{j}")(x, train=train, cln_pairs=pairs,
                                                      sample_weight=sample_weight)
     return jnp.mean(x, axis=(1, 2))                                  # (B, 8w)
@@ -132,17 +188,14 @@ class SmallCNN(nn.Module):
   widths: Sequence[int] = (16, 32, 64, 64)
   features: int = 128
   norm: str = "batch"
-  conv: str = "patches"  # 'patches' (PatchConv: one matmul per conv) or 'xla' (nn.Conv); the same weights
+  conv: str = "patches"  # a `Conv2d` impl (CONV_IMPLS): 'patches' is one matmul per conv; the same weights
 
   @nn.compact
   def __call__(self, x, *, train: bool, cln: Optional[jax.Array] = None, sample_weight=None):
     if self.conv not in CONV_IMPLS:
       raise ValueError(f"SmallCNN: conv {self.conv!r}; expected one of {CONV_IMPLS}")
     for i, w in enumerate(self.widths):
-      if self.conv == "patches":
-        x = PatchConv(w, 3, 2, name=f"conv{i + 1}")(x)
-      else:
-        x = _conv(w, 3, 2, f"conv{i + 1}")(x)
+      x = _conv(w, 3, 2, f"conv{i + 1}", self.conv)(x)
       if self.norm == "batch":
         x = BatchNorm(name=f"bn{i + 1}")(x, train, sample_weight)
       elif self.norm == "layer":
