@@ -11,7 +11,9 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              (cost analysis counts a skipped branch as if it ran, so the full step is the one
                              whose FLOPs it reports)
   S.overhead.*_over_early    median step-time ratios, the variants stepped in turn on the same dropout draws
-  S.infer.batch1_ms          eval forward latency of one frame (condconv); batch64_samples_per_s its throughput
+  S.infer.batch1_ms          eval forward latency of one frame (condconv); batch64_samples_per_s its throughput;
+                             measured in a fresh process that compiles only the eval step (an inference
+                             process); S.infer_in_bench_process is the same in this process, after training
   S.compile_s                first-call time of the condconv train step (trace + compile)
   S.compiles_per_100_steps   programs in the jitted step's cache after 100 steps (cpu; 10 at paper size) with
                              varied dropout draws and random missing sensors: 1 = compiled once
@@ -207,13 +209,12 @@ def bench_train(size: str, peak: float, steps: int, names=tuple(VARIANTS)) -> di
   return out
 
 
-def bench_infer(v: _Variant, reps: int) -> dict:
-  """Eval-forward latency at batch 1 and throughput at batch 64 of the variant's model."""
+def _infer_times(model, cfg, variables, reps: int) -> dict:
+  """Median eval-forward time of `model` at batch 1 (ms) and its throughput at batch 64 (samples/s)."""
   out = {}
-  eval_fn = train.make_eval_step(v.model)
-  variables = sharding.to_host(v.state.model_variables())
+  eval_fn = train.make_eval_step(model)
   for rows in (1, 64):
-    batch = {k: jnp.asarray(a) for k, a in train.host_inputs(sharding._random_batch(v.cfg, rows)).items()}
+    batch = {k: jnp.asarray(a) for k, a in train.host_inputs(sharding._random_batch(cfg, rows)).items()}
     f = jax.jit(eval_fn).lower(variables, batch).compile()
     med = _time(f, variables, batch, reps=reps if rows == 64 else 4 * reps)
     if rows == 1:
@@ -221,6 +222,40 @@ def bench_infer(v: _Variant, reps: int) -> dict:
     else:
       out["batch64_samples_per_s"] = 64 / med
   return out
+
+
+def bench_infer(v: _Variant, reps: int) -> dict:
+  """Eval-forward latency at batch 1 and throughput at batch 64 of the variant's model, in this process (after
+  its train steps: `S.infer_in_bench_process`)."""
+  return _infer_times(v.model, v.cfg, sharding.to_host(v.state.model_variables()), reps)
+
+
+def _infer_child(size: str, reps: int) -> None:
+  """Entry of `bench_infer_fresh`'s subprocess: the condconv model of `size` (initial weights) and nothing
+  else, as an inference process (bin/evaluate) runs it; prints the result as one JSON line."""
+  cfg = config_lib.get_config(VARIANTS["condconv"], size)
+  model = models.build_model(cfg)
+  variables = models.init_variables(model, jax.random.key(0), cfg)
+  print(json.dumps(_infer_times(model, cfg, variables, reps)), flush=True)
+
+
+def bench_infer_fresh(size: str, reps: int, timeout_s: float = 1800) -> dict:
+  """`S.infer`: condconv eval-forward latency at batch 1 and throughput at batch 64, measured in a new process
+  that compiles nothing but the eval step (what an inference or evaluation process is). It inherits this
+  process's environment: XLA_FLAGS (host devices) and the malloc setting (`malloc.tune()`, FLEXLOC_MALLOC).
+  In the bench process itself, after the train steps, batch 1 measured 2-3x slower (`S.infer_in_bench_process`
+  holds that figure)."""
+  import subprocess
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  code = ("from flexloc_jax import malloc; malloc.tune()\n"
+          f"from flexloc_jax import bench; bench._infer_child({size!r}, {int(reps)})")
+  env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+  res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=timeout_s)
+  lines = res.stdout.strip().splitlines()
+  if res.returncode != 0 or not lines:
+    tail = (res.stderr.strip().splitlines() or ["no output"])[-1]
+    raise RuntimeError(f"bench: the inference subprocess ({size}) exited {res.returncode}: {tail}")
+  return json.loads(lines[-1])
 
 
 def _time(f, *args, reps: int) -> float:
@@ -517,8 +552,9 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
   for size in sizes:
     res = bench_train(size, peak, steps[size], tuple(variants))
     condconv = res.pop("_variants")["condconv"]
-    log(f"{size}: inference")
-    res["infer"] = bench_infer(condconv, reps=5 if size == "cpu" else 2)
+    log(f"{size}: inference (a fresh process, then this one)")
+    res["infer"] = bench_infer_fresh(size, reps=5 if size == "cpu" else 2)
+    res["infer_in_bench_process"] = bench_infer(condconv, reps=5 if size == "cpu" else 2)
     if profile_parts:
       log(f"{size}: profile breakdown (condconv)")
       res["profile"] = {"condconv": profile(condconv, reps=5 if size == "cpu" else 2),

@@ -28,12 +28,20 @@ def test_bench_runs_at_tiny_size():
   for v in ("early", "condconv"):
     assert t["train"][v]["samples_per_s"] > 0 and 0 < t["train"][v]["mfu"] < 1
   assert t["overhead"]["condconv_over_early"] > 0
-  assert t["infer"]["batch1_ms"] > 0 and t["infer"]["batch64_samples_per_s"] > 0
+  for key in ("infer", "infer_in_bench_process"):
+    assert t[key]["batch1_ms"] > 0 and t[key]["batch64_samples_per_s"] > 0
   parts = t["profile"]["condconv"]
   assert {"backbone_camera", "fusion", "head_and_loss", "optimizer_update"} <= set(parts)
   rates = parts["achieved_gflops_per_s"]
   assert set(rates) == set(parts) - {"sum_of_parts", "achieved_gflops_per_s"} and all(r > 0 for r in rates.values())
   assert out["peak_rss_mb"] > 0 and out["matmul_peak_flops"] > 0
+
+
+@pytest.mark.slow  # ~25 s (two tiny compiles in a subprocess); bench.run at tiny size (slow too) covers it as well
+def test_fresh_process_inference_reports_both_batches():
+  """bench.bench_infer_fresh runs the eval step in a subprocess and returns its JSON line."""
+  out = bench.bench_infer_fresh("tiny", reps=1)
+  assert out["batch1_ms"] > 0 and out["batch64_samples_per_s"] > 0
 
 
 def test_conv_impl_times_both_convolutions():
