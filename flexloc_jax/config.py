@@ -77,8 +77,8 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.resnet_width = {"tiny": 8, "cpu": 16, "paper": 64}[size]  # Stem width; stages are 1x, 2x, 4x, 8x.
   m.resnet_frozen_stages = 2 if paper else 0  # Frozen: stem + layer1..layerK (reference freezes K=2).
   m.resnet_features = 8 * m.resnet_width      # Output feature width (512 at paper size).
-  # ResNet-18 conv: xla_patch_grad (XLA's convolution, filter gradient as one patch matmul: 1.2-1.3x faster
-  # fwd+bwd on XLA CPU, and fast under lax.cond, bin/bench peer / conv_under_cond) | xla | patches.
+  # ResNet-18 conv: xla_patch_grad (XLA's convolution, filter gradient as one patch matmul: the paper-size
+  # ResNet-18 fwd+bwd 1.25x faster on XLA CPU, bin/bench peer) | xla | patches; the same parameters.
   m.resnet_conv = "xla_patch_grad"
   # Transformer backbones (radar ViT, audio encoder).
   m.vit_dim = {"tiny": 16, "cpu": 64, "paper": 128}[size]     # Token width.
@@ -116,11 +116,13 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.imagenet_weights = ""            # torchvision ResNet-18 state dict (.safetensors or .pth) for camera/depth.
   m.skip_dropped = True              # Skip a modality's encoder (lax.cond) when no sample of the batch has it.
   # ... also for convolutional backbones. XLA CPU runs its own filter-gradient convolution inside a
-  # conditional 7-16x slower (models.ModelSpec.skips), so on only where that convolution is a matmul: the
+  # conditional 7-16x slower (models.ModelSpec.skips), so on only where no conv backward pays that: the
   # SmallCNN's patch_conv (1.05x under lax.cond, bin/bench conv_under_cond; skipping made the cpu condconv
-  # step 1.20x faster) and the ResNet's xla_patch_grad (1.26x under lax.cond, 12 paper-size camera images).
-  m.skip_dropped_convs = ((m.image_backbone == "cnn" and m.cnn_conv == "patches")
-                          or (m.image_backbone == "resnet18" and m.resnet_conv == "xla_patch_grad"))
+  # step 1.20x faster). Not the ResNets: with their filter gradients as matmuls (resnet_conv=xla_patch_grad)
+  # skipping made the paper condconv step 1.15x faster on average (3.50 -> 3.03 s, 14 steps on the same
+  # draws) but a step with every modality 1.7x slower (3.3-3.7 -> 5.7-6.2 s), the steps bimodal (0.5-6.5 s)
+  # and evaluation pays the conditional too; opt in with True (README Performance).
+  m.skip_dropped_convs = m.image_backbone == "cnn" and m.cnn_conv == "patches"
   # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.
   m.late_mean_scale_cm = (400.0, 250.0, 600.0)  # Local-frame (x, y, z) mean range in cm: nodes 2-3 m out, pitched
                                                 # down, see the car up to ~6 m ahead and ~2.5 m below.

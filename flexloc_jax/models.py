@@ -102,9 +102,10 @@ class ModelSpec:
     conditional runs 7-16x slower than outside it (measured fwd+bwd at cpu shapes, 96 images: SmallCNN
     96 ms -> 1962 ms, ResNet-18 width 16 311 ms -> 4533 ms; paper-size ResNet-18, 3 images, 1.7 s -> 27 s),
     far more than the half of the steps it saves. The slow op is the filter gradient: the SmallCNN's
-    `patch_conv` (a matmul) is not affected (1.05x) and the ResNet's `conv_patch_grad` (XLA's convolution,
-    its filter gradient a matmul) barely (1.26x, 12 paper-size images over 2 devices), so the configs turn
-    it on for those (config.py)."""
+    `patch_conv` (a matmul) is not affected (1.05x), so the cpu config turns it on there. The ResNet's
+    `conv_patch_grad` (XLA's convolution, its filter gradient a matmul) is 1.26x slower under `lax.cond` alone
+    (12 paper-size images over 2 devices), but a whole paper step with every modality 1.7x, so the paper
+    config leaves it off (config.py gives the measurement)."""
     return self.skip_dropped and (self.token_backbone(modality) or self.skip_dropped_convs)
 
   def num_cln_layers(self, modality: str) -> int:
