@@ -393,3 +393,11 @@ def test_patch_conv_matches_lax_conv(shape, kernel, stride):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3)
   with pytest.raises(ValueError, match="patch_conv"):
     patch_conv(x[..., :1], w, stride, pad) if shape[-1] > 1 else patch_conv(x[0], w, stride, pad)
+
+
+@pytest.mark.parametrize("key", ["cnn_conv", "resnet_conv"])
+def test_unknown_conv_impl_is_a_config_error(key):
+  cfg = config_lib.get_config("condconv", "tiny")
+  cfg.model[key] = "nope"
+  with pytest.raises(ValueError, match=f"config.model.{key}: 'nope'; expected one of"):
+    models.ModelSpec.from_config(cfg)
