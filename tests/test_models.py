@@ -311,6 +311,12 @@ def test_small_cnn_matches_numpy(norm, conv, conditioned):
   assert out.shape == (3, 5)
 
 
+def _lax_conv(x, w, stride, pad):
+  """XLA's own convolution at HIGHEST precision, NHWC x HWIO, symmetric padding: the reference of the conv tests."""
+  return jax.lax.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)),
+                                      dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=jax.lax.Precision.HIGHEST)
+
+
 @pytest.mark.parametrize("shape,kernel,stride", [((2, 9, 13, 3), 7, 2), ((2, 8, 8, 5), 3, 1), ((1, 7, 6, 4), 1, 2),
                                                  ((3, 10, 11, 4), 3, 2)])
 def test_conv_patch_grad_matches_numpy(shape, kernel, stride):
@@ -323,11 +329,7 @@ def test_conv_patch_grad_matches_numpy(shape, kernel, stride):
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   w = jnp.asarray(rng.normal(size=(kernel, kernel, shape[-1], 5)), jnp.float32)
   pad = (kernel - 1) // 2
-
-  def ref(x, w):
-    return jax.lax.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                        precision=jax.lax.Precision.HIGHEST)
+  ref = lambda x, w: _lax_conv(x, w, stride, pad)
   y = ref(x, w)
   np.testing.assert_allclose(conv_patch_grad(x, w, stride, pad), y, rtol=1e-4, atol=1e-4)
   g = rng.normal(size=y.shape)
@@ -379,11 +381,7 @@ def test_patch_conv_matches_lax_conv(shape, kernel, stride):
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   w = jnp.asarray(rng.normal(size=(kernel, kernel, shape[-1], 6)), jnp.float32)
   pad = (kernel - 1) // 2
-
-  def ref(x, w):
-    return jax.lax.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                        precision=jax.lax.Precision.HIGHEST)
+  ref = lambda x, w: _lax_conv(x, w, stride, pad)
 
   ours = lambda x, w: patch_conv(x, w, stride, pad)
   np.testing.assert_allclose(ours(x, w), ref(x, w), rtol=1e-4, atol=1e-4)
