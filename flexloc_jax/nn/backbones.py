@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jax.sharding import AxisType, NamedSharding, PartitionSpec as P
 
 from flexloc_jax.nn.conditional import cond_affine, cond_norm
-from flexloc_jax.nn.layers import BatchNorm, Linear, layer_norm
+from flexloc_jax.nn.layers import BatchNorm, Dropout, Linear, layer_norm
 from flexloc_jax.nn.transformer import TransformerEncoder
 
 # torchvision's conv init: kaiming_normal_(mode='fan_out', nonlinearity='relu').
@@ -254,7 +254,7 @@ class TokenBackbone(nn.Module):
     x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, s.dim)), x], axis=1) + pos[:, : n + 1]
     if pose_token is not None:
       x = jnp.concatenate([x, pose_token[:, None, :]], axis=1)
-    x = nn.Dropout(s.emb_dropout)(x, deterministic=not train)
+    x = Dropout(s.emb_dropout)(x, deterministic=not train)
     x = TransformerEncoder(s.depth, s.heads, s.dim_head, s.mlp_dim, s.dropout,
                            name="encoder")(x, train=train, cln=cln, pose_context=pose_context)
     return x[:, 0]                                                     # (B, dim): the cls token

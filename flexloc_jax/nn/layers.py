@@ -10,6 +10,7 @@ from typing import Optional
 
 import flax.linen as nn
 import jax
+import jax.extend
 import jax.numpy as jnp
 
 LN_EPS = 1e-5  # PyTorch LayerNorm/BatchNorm default (Flax defaults to 1e-6).
@@ -60,6 +61,57 @@ def layer_norm(x: jax.Array, num_axes: int = 1, eps: float = LN_EPS) -> jax.Arra
   mean = jnp.mean(x, axis=axes, keepdims=True)
   var = jnp.mean(jnp.square(x - mean), axis=axes, keepdims=True)
   return (x - mean) * jax.lax.rsqrt(var + eps)
+
+
+DROPOUT_BITS = 16  # Uniform bits per element: four elements per threefry2x32 evaluation.
+
+
+def dropout_keep(key: jax.Array, rate: float, shape: tuple) -> jax.Array:
+  """Bool keep mask of `shape`, each element kept with probability 1 - rate (rate rounded to 1/65536).
+
+  Element e of the last axis takes 16 bits of threefry2x32(key, (i, 0)), where i counts the (row, e // 4)
+  positions in row-major order: the hash's two 32-bit words give four 16-bit uniforms, kept where >=
+  round(rate * 65536). `jax.random.bernoulli` (what `flax.linen.Dropout` draws) hashes once per element;
+  this hashes once per four, which on XLA's CPU backend takes ~10% off the cpu-size train step (bin/bench).
+  The counter is laid out like the mask, so the draw partitions over a sharded batch like any elementwise op.
+  """
+  if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+    key = jax.random.wrap_key_data(key)  # a raw uint32[2] (old-style) threefry key
+  data = jax.random.key_data(key)
+  if data.shape != (2,) or data.dtype != jnp.uint32:
+    raise ValueError(f"dropout_keep: expected a threefry2x32 key (key data uint32[2]), got {data.dtype}{list(data.shape)}")
+  shape = tuple(shape)
+  last = shape[-1] if shape else 1
+  lead = shape[:-1]
+  words = (last + 3) // 4
+  counter = jax.lax.broadcasted_iota(jnp.uint32, lead + (words,), len(lead))
+  for axis in range(len(lead) - 1, -1, -1):  # row-major flat index of (row, word); sizes < 2^32 elements
+    stride = words * math.prod(lead[axis + 1:])
+    counter = counter + jax.lax.broadcasted_iota(jnp.uint32, lead + (words,), axis) * jnp.uint32(stride)
+  w1, w2 = jax.extend.random.threefry2x32_p.bind(data[0], data[1], counter, jnp.zeros_like(counter))
+  u16 = jnp.stack([w1 & 0xFFFF, w1 >> 16, w2 & 0xFFFF, w2 >> 16], axis=-1).reshape(lead + (4 * words,))
+  threshold = round(rate * (1 << DROPOUT_BITS))
+  return (u16[..., :last] >= jnp.uint32(threshold)).reshape(shape)
+
+
+class Dropout(nn.Module):
+  """Inverted dropout like `flax.linen.Dropout` (same `rate`, `deterministic` and 'dropout' rng stream),
+  with the cheaper mask of `dropout_keep`. Kept values are scaled by 1 / P(keep) of the rounded rate, so
+  the output's expectation is the input's exactly."""
+  rate: float
+
+  @nn.compact
+  def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
+    if not 0.0 <= self.rate <= 1.0:
+      raise ValueError(f"Dropout: rate {self.rate}; expected 0 <= rate <= 1")
+    if deterministic or self.rate == 0.0:
+      return x
+    threshold = round(self.rate * (1 << DROPOUT_BITS))
+    if threshold >= 1 << DROPOUT_BITS:
+      return jnp.zeros_like(x)
+    keep = dropout_keep(self.make_rng("dropout"), self.rate, x.shape)
+    scale = (1 << DROPOUT_BITS) / ((1 << DROPOUT_BITS) - threshold)
+    return jnp.where(keep, x * jnp.asarray(scale, x.dtype), jnp.zeros_like(x))
 
 
 class BatchNorm(nn.Module):

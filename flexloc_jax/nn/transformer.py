@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from flexloc_jax.nn.conditional import cond_norm
-from flexloc_jax.nn.layers import LN_EPS, Linear, gelu, layer_norm
+from flexloc_jax.nn.layers import LN_EPS, Dropout, Linear, gelu, layer_norm
 
 NEG_INF = -1e30  # Finite, so an all-masked row gives a uniform softmax instead of NaN.
 
@@ -42,10 +42,10 @@ class Attention(nn.Module):
     if key_mask is not None:                                             # key_mask (B, Tk): True = attend
       logits = jnp.where(key_mask[:, None, None, :], logits, NEG_INF)
     probs = jax.nn.softmax(logits, axis=-1)
-    probs = nn.Dropout(self.dropout)(probs, deterministic=not train)
+    probs = Dropout(self.dropout)(probs, deterministic=not train)
     out = jnp.einsum("bhqk,bkhd->bqhd", probs, v).reshape(b, t, inner)
     out = Linear(d, name="out")(out)
-    return nn.Dropout(self.dropout)(out, deterministic=not train)
+    return Dropout(self.dropout)(out, deterministic=not train)
 
 
 class FeedForward(nn.Module):
@@ -55,8 +55,8 @@ class FeedForward(nn.Module):
 
   @nn.compact
   def __call__(self, x, *, train: bool):
-    h = nn.Dropout(self.dropout)(gelu(Linear(self.mlp_dim, name="fc1")(x)), deterministic=not train)
-    return nn.Dropout(self.dropout)(Linear(x.shape[-1], name="fc2")(h), deterministic=not train)
+    h = Dropout(self.dropout)(gelu(Linear(self.mlp_dim, name="fc1")(x)), deterministic=not train)
+    return Dropout(self.dropout)(Linear(x.shape[-1], name="fc2")(h), deterministic=not train)
 
 
 class TransformerEncoder(nn.Module):
