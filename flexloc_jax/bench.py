@@ -431,6 +431,33 @@ def skip_convs(size: str, steps: int = 24) -> dict:
   return {"steps": steps, "run_s": mean[False], "skip_s": mean[True], "run_over_skip": mean[False] / mean[True]}
 
 
+def dropout_impl(size: str, steps: int = 24) -> dict:
+  """condconv train steps with the transformers' dropout as `flexloc_jax.nn.layers.Dropout` (one threefry
+  hash per four elements, the default) and as `flax.linen.Dropout` (one per element), stepped in turn on the
+  same modality-dropout draws; median step time of each. The flax variant is built by pointing the modules'
+  `Dropout` name at flax's while its step is traced (measurement only; the library has no such switch)."""
+  import flax.linen as flax_nn
+  from flexloc_jax.nn import backbones, transformer
+  ours = transformer.Dropout, backbones.Dropout
+  try:
+    transformer.Dropout = backbones.Dropout = flax_nn.Dropout
+    variants = {"flax": _Variant("condconv", size, BATCH[size])}
+  finally:
+    transformer.Dropout, backbones.Dropout = ours
+  variants["ours"] = _Variant("condconv", size, BATCH[size])
+  times = {k: [] for k in variants}
+  for i in range(steps):
+    for k, v in variants.items():
+      times[k].append(v.step(jax.random.key(i)))
+  med = {k: float(np.median(t[2:])) for k, t in times.items()}
+  # The same steps from the same init: only the dropout masks differ, so the parameters must (a check that
+  # the two programs are the two implementations).
+  differ = any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
+               zip(jax.tree.leaves(variants["flax"].state.params), jax.tree.leaves(variants["ours"].state.params)))
+  return {"steps": steps, "flax_s": med["flax"], "ours_s": med["ours"], "flax_over_ours": med["flax"] / med["ours"],
+          "params_differ": bool(differ)}
+
+
 def bench_pipeline(consumes_batches_per_s: float, batches: int = 30) -> dict:
   """Batches/s of the training BatchIterator over the cpu dataset (built or simulated if missing)."""
   cfg = config_lib.get_config("condconv", "cpu")
@@ -568,6 +595,9 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
       if condconv.model.spec.image_backbone != "vit":
         log(f"{size}: skipping dropped convolutional encoders")
         res["skip_convs"] = skip_convs(size, steps=24 if size == "cpu" else 8)
+      if size == "cpu":
+        log(f"{size}: transformer dropout, ours against flax's")
+        res["dropout_impl"] = dropout_impl(size)
     out[size] = res
     del condconv  # free this size's compiled steps and states before the next size
   if pipeline_check and "cpu" in sizes:

@@ -76,6 +76,16 @@ def test_skip_convs_times_both_settings(monkeypatch):
   assert out["run_over_skip"] == pytest.approx(out["run_s"] / out["skip_s"])
 
 
+@pytest.mark.slow  # two tiny compiles
+def test_dropout_impl_times_both_and_restores_ours():
+  """bench.dropout_impl: condconv steps with flax's Dropout and with ours; the modules use ours afterwards."""
+  from flexloc_jax.nn import backbones, layers, transformer
+  out = bench.dropout_impl("tiny", steps=3)
+  assert transformer.Dropout is layers.Dropout and backbones.Dropout is layers.Dropout
+  assert out["flax_s"] > 0 and out["ours_s"] > 0 and out["params_differ"]
+  assert out["flax_over_ours"] == pytest.approx(out["flax_s"] / out["ours_s"])
+
+
 def test_resnet18_conv_ops_times_the_three_convolutions():
   """bench.resnet18_conv_ops on one small layer: forward, input gradient and filter gradient, each as ms and
   as 2 * MACs / time."""

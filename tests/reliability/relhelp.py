@@ -32,9 +32,11 @@ def tiny_root(tmp_path_factory):
 
 
 def overrides(root: str, **train_overrides) -> dict:
-  """The config of every run here: tiny, no pretraining, STEPS steps, a checkpoint every EVAL_EVERY."""
+  """The config of every run here: tiny, no pretraining, STEPS steps, a checkpoint every EVAL_EVERY, and the
+  SmallCNN camera/depth backbone (these tests are about checkpoints, signals and faults, not the backbone; the
+  tiny ResNet-18 took most of each run's compile time)."""
   o = {"data.root": root, "data.simulate_if_missing": False, "pretrain.enabled": False,
-       "train.num_steps": STEPS, "train.eval_every": EVAL_EVERY, "train.log_every": 1}
+       "model.image_backbone": "cnn", "train.num_steps": STEPS, "train.eval_every": EVAL_EVERY, "train.log_every": 1}
   o.update({f"train.{k}": v for k, v in train_overrides.items()})
   return o
 

@@ -97,6 +97,8 @@ def test_config_fault_is_one_line_before_any_compute(tiny_root, tmp_path, key, v
   cfg = make_config(tiny_root)
   section, name = key.split(".")
   setattr(cfg[section], name, value)
+  if key == "data.camera_hw":
+    cfg.model.image_backbone = "resnet18"  # the size check under test is the ResNet's
   cfg.pretrain.enabled = section == "pretrain"
   workdir = str(tmp_path / "run")
   t0 = time.monotonic()
