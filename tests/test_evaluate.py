@@ -125,6 +125,7 @@ def trained(tiny_data):
     cfg.train.num_steps = 3
     cfg.train.eval_every = 3
     cfg.pretrain.enabled = False
+    cfg.model.image_backbone = "cnn"  # evaluation is what is tested: the SmallCNN compiles fast
     workdir = str(base / f"condconv-s{seed}")
     results = train.train_and_evaluate(cfg, workdir)
     assert np.isfinite(results["test"]["mean_dist_cm"]) and set(results["test_per_view"]) == {"test00", "test01"}
@@ -170,7 +171,7 @@ def test_bin_evaluate_end_to_end(trained):
   assert "| test00 | test01 | average |" in md and "Modality subsets" in md
   # summary.json: the same MAC count as bin/summary for the same config, and the overhead arithmetic.
   summary = json.load(open(os.path.join(out, "summary.json")))
-  proc = _bin("summary", "--config=configs/condconv.py:tiny")
+  proc = _bin("summary", "--config=configs/condconv.py:tiny", "--config.model.image_backbone=cnn")
   assert proc.returncode == 0, proc.stderr
   printed = json.loads(proc.stdout)
   assert summary["variant"]["macs_per_sample"] == printed["macs_per_sample"]

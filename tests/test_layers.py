@@ -87,3 +87,5 @@ def test_dropout_rejects_a_bad_rate_and_a_non_threefry_key():
     Dropout(1.5).apply({}, jnp.ones(3), deterministic=False, rngs={"dropout": jax.random.key(0)})
   with pytest.raises(ValueError, match="threefry"):
     dropout_keep(jax.random.key(0, impl="rbg"), 0.1, (3,))
+  with pytest.raises(ValueError, match="2\\^32"):
+    dropout_keep(jax.random.key(0), 0.1, (1 << 16, 1 << 18))  # 2^32 hashes: the counter would wrap

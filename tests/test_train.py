@@ -117,10 +117,11 @@ def test_resume_is_exact(tiny_root, tmp_path):
   straight = str(tmp_path / "straight")
   split_run = str(tmp_path / "split")
   cfg2 = _config(tiny_root, num_steps=2 * k, eval_every=k, log_every=k)
-  cfg2.pretrain.enabled = False
-  train.train_and_evaluate(cfg2, straight)
   cfg1 = _config(tiny_root, num_steps=k, eval_every=k, log_every=k)
-  cfg1.pretrain.enabled = False
+  for cfg in (cfg1, cfg2):  # resuming is what is tested: the SmallCNN compiles in a fraction of the ResNet's time
+    cfg.pretrain.enabled = False
+    cfg.model.image_backbone = "cnn"
+  train.train_and_evaluate(cfg2, straight)
   train.train_and_evaluate(cfg1, split_run)       # stop after k steps
   train.train_and_evaluate(cfg2, split_run)       # the same command with 2k steps resumes at k
   model = models.build_model(cfg2)
@@ -142,6 +143,7 @@ def test_resume_is_exact(tiny_root, tmp_path):
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_root, tmp_path):
   cfg = _config(tiny_root, num_steps=8, eval_every=2, log_every=2, fault_nan_step=5)
   cfg.pretrain.enabled = False
+  cfg.model.image_backbone = "cnn"  # the guard is what is tested, not the backbone
   workdir = str(tmp_path / "nan")
   with pytest.raises(FloatingPointError, match="step 5: non-finite loss"):
     train.train_and_evaluate(cfg, workdir)

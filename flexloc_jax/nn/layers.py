@@ -72,7 +72,8 @@ def dropout_keep(key: jax.Array, rate: float, shape: tuple) -> jax.Array:
   Element e of the last axis takes 16 bits of threefry2x32(key, (i, 0)), where i counts the (row, e // 4)
   positions in row-major order: the hash's two 32-bit words give four 16-bit uniforms, kept where >=
   round(rate * 65536). `jax.random.bernoulli` (what `flax.linen.Dropout` draws) hashes once per element;
-  this hashes once per four, which on XLA's CPU backend takes ~10% off the cpu-size train step (bin/bench).
+  this hashes once per four, which on XLA's CPU backend makes the cpu-size condconv train step 1.04-1.10x
+  faster (bin/bench `cpu.dropout_impl`).
   The counter is laid out like the mask, so the draw partitions over a sharded batch like any elementwise op.
   """
   if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
@@ -84,8 +85,11 @@ def dropout_keep(key: jax.Array, rate: float, shape: tuple) -> jax.Array:
   last = shape[-1] if shape else 1
   lead = shape[:-1]
   words = (last + 3) // 4
+  if math.prod(lead) * words >= 1 << 32:
+    raise ValueError(f"dropout_keep: shape {shape} needs {math.prod(lead) * words} hashes; the uint32 counter "
+                     f"holds fewer than 2^32")
   counter = jax.lax.broadcasted_iota(jnp.uint32, lead + (words,), len(lead))
-  for axis in range(len(lead) - 1, -1, -1):  # row-major flat index of (row, word); sizes < 2^32 elements
+  for axis in range(len(lead) - 1, -1, -1):  # row-major flat index of (row, word)
     stride = words * math.prod(lead[axis + 1:])
     counter = counter + jax.lax.broadcasted_iota(jnp.uint32, lead + (words,), axis) * jnp.uint32(stride)
   w1, w2 = jax.extend.random.threefry2x32_p.bind(data[0], data[1], counter, jnp.zeros_like(counter))
