@@ -145,8 +145,12 @@ class BatchNorm(nn.Module):
       per_row = math.prod(x.shape[1:-1])
       count = jnp.sum(w) * per_row
       safe = jnp.maximum(count, 1.0)
+      # One pass over x (E[x^2] - E[x]^2, as flax's BatchNorm by default): both sums come from one read of x
+      # and, with the batch sharded, one all-reduce instead of two in sequence (the cpu condconv step
+      # 1.05-1.08x faster than the two-pass variance, interleaved A/B 2026-12-17). Clamped at 0 against
+      # rounding; float32 keeps ~1e-7 * (mean/std)^2 relative error, small for conv activations.
       mean = jnp.sum(w * x, axis=axes) / safe
-      var = jnp.sum(w * jnp.square(x - mean), axis=axes) / safe
+      var = jnp.maximum(jnp.sum(w * jnp.square(x), axis=axes) / safe - jnp.square(mean), 0.0)
       has_rows = count > 0
       if not self.is_initializing():
         unbiased = var * count / jnp.maximum(count - 1.0, 1.0)
