@@ -458,6 +458,28 @@ def dropout_impl(size: str, steps: int = 24) -> dict:
           "params_differ": bool(differ)}
 
 
+def batchnorm_variance(size: str, steps: int = 24) -> dict:
+  """condconv train steps with BatchNorm's one-pass batch variance (the default) and the two-pass one
+  (`fast_variance=False`), stepped in turn on the same draws; median step time of each. The two-pass variant
+  is built by pointing the backbones' `BatchNorm` name at a two-pass partial while its step is traced."""
+  import functools
+  from flexloc_jax.nn import backbones, layers
+  ours = backbones.BatchNorm
+  try:
+    backbones.BatchNorm = functools.partial(layers.BatchNorm, fast_variance=False)
+    variants = {"two_pass": _Variant("condconv", size, BATCH[size])}
+  finally:
+    backbones.BatchNorm = ours
+  variants["one_pass"] = _Variant("condconv", size, BATCH[size])
+  times = {k: [] for k in variants}
+  for i in range(steps):
+    for k, v in variants.items():
+      times[k].append(v.step(jax.random.key(i)))
+  med = {k: float(np.median(t[2:])) for k, t in times.items()}
+  return {"steps": steps, "two_pass_s": med["two_pass"], "one_pass_s": med["one_pass"],
+          "two_pass_over_one_pass": med["two_pass"] / med["one_pass"]}
+
+
 def bench_pipeline(consumes_batches_per_s: float, batches: int = 30) -> dict:
   """Batches/s of the training BatchIterator over the cpu dataset (built or simulated if missing)."""
   cfg = config_lib.get_config("condconv", "cpu")
@@ -598,6 +620,8 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
       if size == "cpu":
         log(f"{size}: transformer dropout, ours against flax's")
         res["dropout_impl"] = dropout_impl(size)
+        log(f"{size}: BatchNorm variance, one pass against two")
+        res["batchnorm_variance"] = batchnorm_variance(size)
     out[size] = res
     del condconv  # free this size's compiled steps and states before the next size
   if pipeline_check and "cpu" in sizes:

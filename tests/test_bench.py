@@ -86,6 +86,15 @@ def test_dropout_impl_times_both_and_restores_ours():
   assert out["flax_over_ours"] == pytest.approx(out["flax_s"] / out["ours_s"])
 
 
+@pytest.mark.slow  # two tiny compiles
+def test_batchnorm_variance_times_both_and_restores_ours():
+  from flexloc_jax.nn import backbones, layers
+  out = bench.batchnorm_variance("tiny", steps=3)
+  assert backbones.BatchNorm is layers.BatchNorm
+  assert out["two_pass_s"] > 0 and out["one_pass_s"] > 0
+  assert out["two_pass_over_one_pass"] == pytest.approx(out["two_pass_s"] / out["one_pass_s"])
+
+
 def test_resnet18_conv_ops_times_the_three_convolutions():
   """bench.resnet18_conv_ops on one small layer: forward, input gradient and filter gradient, each as ms and
   as 2 * MACs / time."""

@@ -1,10 +1,11 @@
-"""nn/layers.py Dropout: its mask against a numpy Threefry-2x32, and its inverted-dropout semantics."""
+"""nn/layers.py: Dropout's mask against a numpy Threefry-2x32 and its inverted-dropout semantics; BatchNorm's
+batch statistics (one-pass and two-pass variance) against numpy."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flexloc_jax.nn.layers import Dropout, dropout_keep
+from flexloc_jax.nn.layers import BatchNorm, Dropout, dropout_keep
 
 M32 = 0xFFFFFFFF
 
@@ -89,3 +90,22 @@ def test_dropout_rejects_a_bad_rate_and_a_non_threefry_key():
     dropout_keep(jax.random.key(0, impl="rbg"), 0.1, (3,))
   with pytest.raises(ValueError, match="2\\^32"):
     dropout_keep(jax.random.key(0), 0.1, (1 << 16, 1 << 18))  # 2^32 hashes: the counter would wrap
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_batchnorm_train_statistics_match_numpy(fast):
+  """Training-mode output and running-statistic update against numpy (float64, two-pass), with masked rows
+  left out of the statistics, for both variance formulas; activations with |mean| ~ 3 std."""
+  rng = np.random.default_rng(0)
+  x = (3.0 + rng.normal(size=(6, 5, 7, 4))).astype(np.float32)
+  w = np.array([1, 1, 0, 1, 0, 1], np.float32)
+  layer = BatchNorm(fast_variance=fast)
+  variables = layer.init(jax.random.key(0), jnp.asarray(x), train=False)
+  y, upd = layer.apply(variables, jnp.asarray(x), train=True, sample_weight=jnp.asarray(w), mutable=["batch_stats"])
+  rows = x[w > 0].astype(np.float64)
+  mean = rows.mean(axis=(0, 1, 2))
+  var = rows.var(axis=(0, 1, 2))
+  np.testing.assert_allclose(np.asarray(y), (x - mean) / np.sqrt(var + 1e-5), rtol=1e-4, atol=1e-4)
+  n = rows.size // 4
+  np.testing.assert_allclose(np.asarray(upd["batch_stats"]["mean"]), 0.1 * mean, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(upd["batch_stats"]["var"]), 0.9 + 0.1 * var * n / (n - 1), rtol=1e-5)

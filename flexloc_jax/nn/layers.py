@@ -128,6 +128,7 @@ class BatchNorm(nn.Module):
   """
   momentum: float = 0.1  # PyTorch convention: new = (1 - m) * old + m * batch.
   eps: float = LN_EPS
+  fast_variance: bool = True  # One-pass batch variance (below); False: mean((x - mean)^2), a second pass.
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool, sample_weight: Optional[jax.Array] = None) -> jax.Array:
@@ -147,10 +148,13 @@ class BatchNorm(nn.Module):
       safe = jnp.maximum(count, 1.0)
       # One pass over x (E[x^2] - E[x]^2, as flax's BatchNorm by default): both sums come from one read of x
       # and, with the batch sharded, one all-reduce instead of two in sequence (the cpu condconv step
-      # 1.05-1.08x faster than the two-pass variance, interleaved A/B 2026-12-17). Clamped at 0 against
+      # 1.05-1.08x faster than the two-pass variance: bin/bench `cpu.batchnorm_variance`). Clamped at 0 against
       # rounding; float32 keeps ~1e-7 * (mean/std)^2 relative error, small for conv activations.
       mean = jnp.sum(w * x, axis=axes) / safe
-      var = jnp.maximum(jnp.sum(w * jnp.square(x), axis=axes) / safe - jnp.square(mean), 0.0)
+      if self.fast_variance:
+        var = jnp.maximum(jnp.sum(w * jnp.square(x), axis=axes) / safe - jnp.square(mean), 0.0)
+      else:
+        var = jnp.sum(w * jnp.square(x - mean), axis=axes) / safe
       has_rows = count > 0
       if not self.is_initializing():
         unbiased = var * count / jnp.maximum(count - 1.0, 1.0)
