@@ -419,14 +419,20 @@ def conv_impl(v: _Variant, reps: int) -> dict:
   return {"images": b * n, "xla_s": med["xla"], "patches_s": med["patches"], "xla_over_patches": med["xla"] / med["patches"]}
 
 
+def _step_in_turn(variants: dict, steps: int) -> dict:
+  """Steps every variant in turn on the same keys (key(0), key(1), ...); each one's step times in order."""
+  times = {k: [] for k in variants}
+  for i in range(steps):
+    for k, v in variants.items():
+      times[k].append(v.step(jax.random.key(i)))
+  return times
+
+
 def skip_convs(size: str, steps: int = 24) -> dict:
   """condconv train steps with and without skipping dropped convolutional encoders (`model.skip_dropped_convs`),
   stepped in turn on the same dropout draws; mean step time over all but the first two steps of each."""
   variants = {skip: _Variant("condconv", size, BATCH[size], {"skip_dropped_convs": skip}) for skip in (False, True)}
-  times = {skip: [] for skip in variants}
-  for i in range(steps):
-    for skip, v in variants.items():
-      times[skip].append(v.step(jax.random.key(i)))
+  times = _step_in_turn(variants, steps)
   mean = {skip: float(np.mean(t[2:])) for skip, t in times.items()}
   return {"steps": steps, "run_s": mean[False], "skip_s": mean[True], "run_over_skip": mean[False] / mean[True]}
 
@@ -445,10 +451,7 @@ def dropout_impl(size: str, steps: int = 24) -> dict:
   finally:
     transformer.Dropout, backbones.Dropout = ours
   variants["ours"] = _Variant("condconv", size, BATCH[size])
-  times = {k: [] for k in variants}
-  for i in range(steps):
-    for k, v in variants.items():
-      times[k].append(v.step(jax.random.key(i)))
+  times = _step_in_turn(variants, steps)
   med = {k: float(np.median(t[2:])) for k, t in times.items()}
   # The same steps from the same init: only the dropout masks differ, so the parameters must (a check that
   # the two programs are the two implementations).
@@ -471,10 +474,7 @@ def batchnorm_variance(size: str, steps: int = 24) -> dict:
   finally:
     backbones.BatchNorm = ours
   variants["one_pass"] = _Variant("condconv", size, BATCH[size])
-  times = {k: [] for k in variants}
-  for i in range(steps):
-    for k, v in variants.items():
-      times[k].append(v.step(jax.random.key(i)))
+  times = _step_in_turn(variants, steps)
   med = {k: float(np.median(t[2:])) for k, t in times.items()}
   return {"steps": steps, "two_pass_s": med["two_pass"], "one_pass_s": med["one_pass"],
           "two_pass_over_one_pass": med["two_pass"] / med["one_pass"]}
