@@ -38,6 +38,7 @@ A benchmark prints figures; nothing here passes or fails. Medians resist the oth
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -437,19 +438,29 @@ def skip_convs(size: str, steps: int = 24) -> dict:
   return {"steps": steps, "run_s": mean[False], "skip_s": mean[True], "run_over_skip": mean[False] / mean[True]}
 
 
+@contextlib.contextmanager
+def _names_pointing_at(modules, name: str, value):
+  """Within the block, `module.<name>` is `value` in each of `modules` (restored after): a variant traced
+  there builds its layers from `value` (measurement only; the library has no such switch)."""
+  saved = [getattr(m, name) for m in modules]
+  try:
+    for m in modules:
+      setattr(m, name, value)
+    yield
+  finally:
+    for m, old in zip(modules, saved):
+      setattr(m, name, old)
+
+
 def dropout_impl(size: str, steps: int = 24) -> dict:
   """condconv train steps with the transformers' dropout as `flexloc_jax.nn.layers.Dropout` (one threefry
   hash per four elements, the default) and as `flax.linen.Dropout` (one per element), stepped in turn on the
-  same modality-dropout draws; median step time of each. The flax variant is built by pointing the modules'
-  `Dropout` name at flax's while its step is traced (measurement only; the library has no such switch)."""
+  same modality-dropout draws; median step time of each. The flax variant is built with the modules'
+  `Dropout` name pointing at flax's while its step is traced."""
   import flax.linen as flax_nn
   from flexloc_jax.nn import backbones, transformer
-  ours = transformer.Dropout, backbones.Dropout
-  try:
-    transformer.Dropout = backbones.Dropout = flax_nn.Dropout
+  with _names_pointing_at((transformer, backbones), "Dropout", flax_nn.Dropout):
     variants = {"flax": _Variant("condconv", size, BATCH[size])}
-  finally:
-    transformer.Dropout, backbones.Dropout = ours
   variants["ours"] = _Variant("condconv", size, BATCH[size])
   times = _step_in_turn(variants, steps)
   med = {k: float(np.median(t[2:])) for k, t in times.items()}
@@ -464,15 +475,11 @@ def dropout_impl(size: str, steps: int = 24) -> dict:
 def batchnorm_variance(size: str, steps: int = 24) -> dict:
   """condconv train steps with BatchNorm's one-pass batch variance (the default) and the two-pass one
   (`fast_variance=False`), stepped in turn on the same draws; median step time of each. The two-pass variant
-  is built by pointing the backbones' `BatchNorm` name at a two-pass partial while its step is traced."""
+  is built with the backbones' `BatchNorm` name pointing at a two-pass partial while its step is traced."""
   import functools
   from flexloc_jax.nn import backbones, layers
-  ours = backbones.BatchNorm
-  try:
-    backbones.BatchNorm = functools.partial(layers.BatchNorm, fast_variance=False)
+  with _names_pointing_at((backbones,), "BatchNorm", functools.partial(layers.BatchNorm, fast_variance=False)):
     variants = {"two_pass": _Variant("condconv", size, BATCH[size])}
-  finally:
-    backbones.BatchNorm = ours
   variants["one_pass"] = _Variant("condconv", size, BATCH[size])
   times = _step_in_turn(variants, steps)
   med = {k: float(np.median(t[2:])) for k, t in times.items()}

@@ -66,6 +66,11 @@ def layer_norm(x: jax.Array, num_axes: int = 1, eps: float = LN_EPS) -> jax.Arra
 DROPOUT_BITS = 16  # Uniform bits per element: four elements per threefry2x32 evaluation.
 
 
+def _dropout_threshold(rate: float) -> int:
+  """The 16-bit draw below which an element is dropped: rate rounded to a multiple of 1/65536."""
+  return round(rate * (1 << DROPOUT_BITS))
+
+
 def dropout_keep(key: jax.Array, rate: float, shape: tuple) -> jax.Array:
   """Bool keep mask of `shape`, each element kept with probability 1 - rate (rate rounded to 1/65536).
 
@@ -94,7 +99,7 @@ def dropout_keep(key: jax.Array, rate: float, shape: tuple) -> jax.Array:
     counter = counter + jax.lax.broadcasted_iota(jnp.uint32, lead + (words,), axis) * jnp.uint32(stride)
   w1, w2 = jax.extend.random.threefry2x32_p.bind(data[0], data[1], counter, jnp.zeros_like(counter))
   u16 = jnp.stack([w1 & 0xFFFF, w1 >> 16, w2 & 0xFFFF, w2 >> 16], axis=-1).reshape(lead + (4 * words,))
-  threshold = round(rate * (1 << DROPOUT_BITS))
+  threshold = _dropout_threshold(rate)
   return (u16[..., :last] >= jnp.uint32(threshold)).reshape(shape)
 
 
@@ -110,7 +115,7 @@ class Dropout(nn.Module):
       raise ValueError(f"Dropout: rate {self.rate}; expected 0 <= rate <= 1")
     if deterministic or self.rate == 0.0:
       return x
-    threshold = round(self.rate * (1 << DROPOUT_BITS))
+    threshold = _dropout_threshold(self.rate)
     if threshold >= 1 << DROPOUT_BITS:
       return jnp.zeros_like(x)
     keep = dropout_keep(self.make_rng("dropout"), self.rate, x.shape)
@@ -147,8 +152,8 @@ class BatchNorm(nn.Module):
       count = jnp.sum(w) * per_row
       safe = jnp.maximum(count, 1.0)
       # One pass over x (E[x^2] - E[x]^2, as flax's BatchNorm by default): both sums come from one read of x
-      # and, with the batch sharded, one all-reduce instead of two in sequence (the cpu condconv step
-      # 1.05-1.08x faster than the two-pass variance: bin/bench `cpu.batchnorm_variance`). Clamped at 0 against
+      # and, with the batch sharded, one all-reduce instead of two in sequence (the cpu condconv step 1.05-1.08x
+      # faster in a scratch A/B, 1.005x in bin/bench `cpu.batchnorm_variance`: small). Clamped at 0 against
       # rounding; float32 keeps ~1e-7 * (mean/std)^2 relative error, small for conv activations.
       mean = jnp.sum(w * x, axis=axes) / safe
       if self.fast_variance:
