@@ -29,16 +29,24 @@ Everything is measured in one run on this machine, and every ratio is measured s
   peak_rss_mb                peak resident memory of this process (it ran all the train steps above)
   peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours (batch sharded
                              over the host devices, as the train step) / torch 2.13 CPU, when torch is
-                             installed (`pip install -e '.[torch]'`); also unsharded (`..._one_device`)
+                             installed (`pip install -e '.[torch]'`); also unsharded (`..._one_device`),
+                             with the former default convolutions (`..._patch_grad`: conv_patch_grad for
+                             every conv) and with XLA's own (`..._xla_filter_grad`)
   peer.conv_ops              XLA's forward, input-gradient and filter-gradient convolution of each ResNet-18
                              layer alone: ms and achieved GFLOP/s (against matmul_peak_flops); `dk_patches`
-                             is the filter gradient as ResNet18 computes it (`conv_patch_grad`, a matmul)
+                             is the filter gradient as `conv_patch_grad` computes it (a matmul)
+  peer.winograd_layers       fwd + bwd of each 3x3 stride-1 ResNet-18 layer as conv_patch_grad (tile 0) and
+                             by Winograd tiles 2 and 4, batches 4 and 12: the fastest against winograd_tile's
+  peer.max_pool              the stem's max pool fwd + bwd, flax's (select_and_scatter) against ours
+  S.resnet_conv              (ResNet sizes) condconv step time with model.resnet_conv=xla_patch_grad against
+                             winograd (the default), same dropout draws, stepped in turn
 
 A benchmark prints figures; nothing here passes or fails. Medians resist the other jobs of a shared machine.
 """
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import platform
@@ -54,7 +62,7 @@ from jax.sharding import AxisType
 
 from flexloc_jax import config as config_lib
 from flexloc_jax import models, sharding, train
-from flexloc_jax.nn.backbones import conv_patch_grad
+from flexloc_jax.nn.backbones import WINOGRAD_TILES, conv_patch_grad, max_pool, winograd_conv, winograd_tile
 
 VARIANTS = {"early": "none", "condconv": "condconv", "cln": "cln", "late": "late"}
 BATCH = {"tiny": 4, "cpu": 32, "paper": 4}  # train batch per size (paper: a small batch on a CPU)
@@ -476,7 +484,6 @@ def batchnorm_variance(size: str, steps: int = 24) -> dict:
   """condconv train steps with BatchNorm's one-pass batch variance (the default) and the two-pass one
   (`fast_variance=False`), stepped in turn on the same draws; median step time of each. The two-pass variant
   is built with the backbones' `BatchNorm` name pointing at a two-pass partial while its step is traced."""
-  import functools
   from flexloc_jax.nn import backbones, layers
   with _names_pointing_at((backbones,), "BatchNorm", functools.partial(layers.BatchNorm, fast_variance=False)):
     variants = {"two_pass": _Variant("condconv", size, BATCH[size])}
@@ -541,6 +548,73 @@ def resnet18_conv_ops(mesh, reps: int = 5, convs=RESNET18_CONVS) -> dict:
   return out
 
 
+def winograd_layers(mesh, batches=(4, 12), reps: int = 5, convs=RESNET18_CONVS) -> dict:
+  """fwd + bwd (both gradients) of each ResNet-18 3x3 stride-1 layer at 3x270x480 as `conv_patch_grad`
+  (tile 0) and as `winograd_conv` with tiles 2 and 4, the batch sharded over `mesh`, in turn (median ms), with
+  the tile `winograd_tile` picks: the data behind its thresholds. Batch 4 is the peer's, 12 a paper train
+  step's camera batch (4 samples x 3 nodes)."""
+  batch_sh, rep = sharding.batch_sharding(mesh), sharding.replicated(mesh)
+  out = {}
+  for b in batches:
+    for name, h, w, c, o, k, s in convs:
+      if (k, s) != (3, 1):
+        continue
+      rng = np.random.default_rng(0)
+      x = jax.device_put(rng.standard_normal((b, h, w, c), np.float32), batch_sh)
+      kern = jax.device_put(rng.standard_normal((3, 3, c, o), np.float32) * 0.05, rep)
+      convs = {0: lambda x, kern: conv_patch_grad(x, kern, 1, 1)}
+      convs.update({t: functools.partial(winograd_conv, tile=t) for t in WINOGRAD_TILES})
+      fns = {t: jax.jit(jax.grad(lambda x, kern, f=f: jnp.sum(f(x, kern) ** 2), argnums=(0, 1)))
+             for t, f in convs.items()}
+      times = {t: [] for t in fns}
+      for t, f in fns.items():
+        _block(f(x, kern))
+      for _ in range(reps):
+        for t, f in fns.items():
+          t0 = time.perf_counter()
+          _block(f(x, kern))
+          times[t].append(time.perf_counter() - t0)
+      med = {t: float(np.median(v)) * 1e3 for t, v in times.items()}
+      out[f"{name}_b{b}"] = {**{f"tile{t}_ms": v for t, v in med.items()}, "fastest_tile": min(med, key=med.get),
+                             "winograd_tile": winograd_tile(b, h, w, c)}
+  return out
+
+
+def max_pool_grad(mesh, reps: int = 7, shape=(4, 135, 240, 64)) -> dict:
+  """ResNet-18's stem max pool (3x3, stride 2) fwd + bwd on the peer's post-ReLU map (4, 135, 240, 64), the
+  batch sharded over `mesh`: `flax.linen.max_pool` (reduce_window, a select_and_scatter backward) against
+  ours (`nn.backbones.max_pool`), in turn, median ms."""
+  import flax.linen as flax_nn
+  rng = np.random.default_rng(0)
+  x = jax.device_put(np.maximum(rng.standard_normal(shape, np.float32), 0),
+                     sharding.batch_sharding(mesh))
+  pools = {"flax": lambda x: flax_nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1))),
+           "ours": lambda x: max_pool(x, 3, 2, 1)}
+  fns = {k: jax.jit(jax.grad(lambda x, f=f: jnp.sum(f(x) ** 2))) for k, f in pools.items()}
+  for f in fns.values():
+    _block(f(x))
+  times = {k: [] for k in fns}
+  for _ in range(reps):
+    for k, f in fns.items():
+      t0 = time.perf_counter()
+      _block(f(x))
+      times[k].append(time.perf_counter() - t0)
+  med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
+  return {"flax_ms": med["flax"], "ours_ms": med["ours"], "flax_over_ours": med["flax"] / med["ours"]}
+
+
+def resnet_conv(size: str, steps: int = 8) -> dict:
+  """condconv train steps with the ResNets' 3x3 stride-1 convs by Winograd (`model.resnet_conv=winograd`,
+  the default) and as `xla_patch_grad` (the former default), stepped in turn on the same dropout draws;
+  median step time of each over all but the first two steps."""
+  variants = {impl: _Variant("condconv", size, BATCH[size], {"resnet_conv": impl})
+              for impl in ("xla_patch_grad", "winograd")}
+  times = _step_in_turn(variants, steps)
+  med = {k: float(np.median(t[2:])) for k, t in times.items()}
+  return {"steps": steps, "patch_grad_s": med["xla_patch_grad"], "winograd_s": med["winograd"],
+          "patch_grad_over_winograd": med["xla_patch_grad"] / med["winograd"]}
+
+
 def bench_peer(reps: int = 5) -> dict:
   """Paper-size ResNet-18 forward + backward at batch 4 (3x270x480, train-mode BatchNorm, loss = sum of
   squared features): ours under XLA against torch's CPU path, interleaved, median step-time ratio.
@@ -564,11 +638,12 @@ def bench_peer(reps: int = 5) -> dict:
       return jnp.sum(y ** 2)
     return jax.jit(jax.grad(loss))
   mesh = jax.make_mesh((len(jax.devices()),), ("data",), axis_types=(AxisType.Auto,))  # as sharding.make_mesh
-  ours, ours_xla = grad_fn(ResNet18(64)), grad_fn(ResNet18(64, conv="xla"))
+  ours = grad_fn(ResNet18(64))
   sharded = (jax.device_put(variables["params"], sharding.replicated(mesh)),
              jax.device_put(x, sharding.batch_sharding(mesh)))
   runs = {"sharded": (ours, sharded), "one_device": (ours, (variables["params"], jnp.asarray(x))),
-          "xla_filter_grad": (ours_xla, sharded)}
+          "patch_grad": (grad_fn(ResNet18(64, conv="xla_patch_grad")), sharded),
+          "xla_filter_grad": (grad_fn(ResNet18(64, conv="xla")), sharded)}
   for f, a in runs.values():
     _block(f(*a))
   tm = TorchResNet18()
@@ -588,12 +663,15 @@ def bench_peer(reps: int = 5) -> dict:
     t0 = time.perf_counter()
     torch_step()
     times["torch"].append(time.perf_counter() - t0)
-  o, o1, ox, t = (float(np.median(times[k])) for k in ("sharded", "one_device", "xla_filter_grad", "torch"))
+  o, o1, op, ox, t = (float(np.median(times[k])) for k in ("sharded", "one_device", "patch_grad",
+                                                            "xla_filter_grad", "torch"))
   return {"resnet18_ours_over_torch": o / t, "resnet18_ours_over_torch_one_device": o1 / t,
-          "resnet18_ours_over_torch_xla_filter_grad": ox / t, "ours_s": o, "ours_one_device_s": o1,
-          "ours_xla_filter_grad_s": ox, "torch_s": t, "torch_version": torch.__version__,
-          "torch_threads": torch.get_num_threads(), "devices": len(jax.devices()), "batch": 4,
-          "input": [3, 270, 480], "conv_ops": resnet18_conv_ops(mesh)}
+          "resnet18_ours_over_torch_patch_grad": op / t, "resnet18_ours_over_torch_xla_filter_grad": ox / t,
+          "ours_s": o, "ours_one_device_s": o1, "ours_patch_grad_s": op, "ours_xla_filter_grad_s": ox,
+          "torch_s": t, "torch_version": torch.__version__, "torch_threads": torch.get_num_threads(),
+          "devices": len(jax.devices()), "batch": 4, "input": [3, 270, 480],
+          "conv_ops": resnet18_conv_ops(mesh), "winograd_layers": winograd_layers(mesh),
+          "max_pool": max_pool_grad(mesh)}
 
 
 def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pipeline_check: bool = True,
@@ -624,6 +702,9 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
       if condconv.model.spec.image_backbone != "vit":
         log(f"{size}: skipping dropped convolutional encoders")
         res["skip_convs"] = skip_convs(size, steps=24 if size == "cpu" else 8)
+      if condconv.model.spec.image_backbone == "resnet18":
+        log(f"{size}: ResNet convolutions, Winograd against xla_patch_grad")
+        res["resnet_conv"] = resnet_conv(size)
       if size == "cpu":
         log(f"{size}: transformer dropout, ours against flax's")
         res["dropout_impl"] = dropout_impl(size)

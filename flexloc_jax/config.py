@@ -77,9 +77,10 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.resnet_width = {"tiny": 8, "cpu": 16, "paper": 64}[size]  # Stem width; stages are 1x, 2x, 4x, 8x.
   m.resnet_frozen_stages = 2 if paper else 0  # Frozen: stem + layer1..layerK (reference freezes K=2).
   m.resnet_features = 8 * m.resnet_width      # Output feature width (512 at paper size).
-  # ResNet-18 conv: xla_patch_grad (XLA's convolution, filter gradient as one patch matmul: the paper-size
-  # ResNet-18 fwd+bwd 1.25x faster on XLA CPU, bin/bench peer) | xla | patches; the same parameters.
-  m.resnet_conv = "xla_patch_grad"
+  # ResNet-18 conv: winograd (3x3 stride-1 convs by Winograd F(4x4 or 2x2, 3x3), the others as
+  # xla_patch_grad: paper condconv train step 1.135x faster, bin/bench peer) | xla_patch_grad (XLA's
+  # convolution, filter gradient as one patch matmul) | xla | patches; the same parameters.
+  m.resnet_conv = "winograd"
   # Transformer backbones (radar ViT, audio encoder).
   m.vit_dim = {"tiny": 16, "cpu": 64, "paper": 128}[size]     # Token width.
   m.vit_depth = {"tiny": 1, "cpu": 2, "paper": 6}[size]       # Blocks.
@@ -118,8 +119,8 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   # ... also for convolutional backbones. XLA CPU runs its own filter-gradient convolution inside a
   # conditional 7-16x slower (models.ModelSpec.skips), so on only where no conv backward pays that: the
   # SmallCNN's patch_conv (1.05x under lax.cond, bin/bench conv_under_cond; skipping made the cpu condconv
-  # step 1.20x faster). Not the ResNets: with their filter gradients as matmuls (resnet_conv=xla_patch_grad)
-  # skipping made the paper condconv step 1.15x faster on average (3.50 -> 3.03 s, 14 steps on the same
+  # step 1.20x faster). Not the ResNets: with their filter gradients as matmuls (resnet_conv=xla_patch_grad,
+  # the default before winograd) skipping made the paper condconv step 1.15x faster on average (3.50 -> 3.03 s, 14 steps on the same
   # draws) but a step with every modality 1.7x slower (3.3-3.7 -> 5.7-6.2 s), the steps bimodal (0.5-6.5 s)
   # and evaluation pays the conditional too; opt in with True (README Performance).
   m.skip_dropped_convs = m.image_backbone == "cnn" and m.cnn_conv == "patches"

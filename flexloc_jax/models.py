@@ -60,7 +60,7 @@ class ModelSpec:
   radar_hw: Sequence[int] = (256, 16)
   resnet_width: int = 64
   resnet_frozen_stages: int = 2
-  resnet_conv: str = "xla_patch_grad"  # ResNet18's convolution (nn/backbones.py CONV_IMPLS; same weights)
+  resnet_conv: str = "winograd"  # ResNet18's convolution (nn/backbones.py CONV_IMPLS; same weights)
   vit: TransformerSpec = TransformerSpec()
   audio_pos_len: int = 65
   radar_patch: Sequence[int] = (16, 4)

@@ -77,6 +77,14 @@ def test_skip_convs_times_both_settings(monkeypatch):
 
 
 @pytest.mark.slow  # two tiny compiles
+def test_resnet_conv_times_winograd_and_patch_grad():
+  """bench.resnet_conv at tiny size (ResNet-18 camera/depth backbones): both conv impls stepped in turn."""
+  out = bench.resnet_conv("tiny", steps=3)
+  assert out["patch_grad_s"] > 0 and out["winograd_s"] > 0
+  assert out["patch_grad_over_winograd"] == pytest.approx(out["patch_grad_s"] / out["winograd_s"])
+
+
+@pytest.mark.slow  # two tiny compiles
 def test_dropout_impl_times_both_and_restores_ours():
   """bench.dropout_impl: condconv steps with flax's Dropout and with ours; the modules use ours afterwards."""
   from flexloc_jax.nn import backbones, layers, transformer
@@ -105,6 +113,25 @@ def test_resnet18_conv_ops_times_the_three_convolutions():
   for op in ("fwd", "dx", "dk", "dk_patches"):
     assert row[f"{op}_ms"] > 0
     assert row[f"{op}_gflops"] == pytest.approx(2 * macs / (row[f"{op}_ms"] / 1e3) / 1e9)
+
+
+def test_winograd_layers_times_every_tile_of_3x3_stride_1_layers():
+  """bench.winograd_layers on small layers: each 3x3 stride-1 layer gets tiles 0 (conv_patch_grad), 2 and 4
+  timed and the rule's pick; other layers are left out."""
+  mesh = jax.make_mesh((1,), ("data",), devices=jax.devices()[:1])
+  out = bench.winograd_layers(mesh, batches=(2,), reps=1,
+                              convs=(("s1", 8, 10, 3, 4, 3, 1), ("s2", 8, 10, 3, 4, 3, 2)))
+  assert list(out) == ["s1_b2"]
+  row = out["s1_b2"]
+  assert all(row[f"tile{t}_ms"] > 0 for t in (0, 2, 4))
+  assert row["fastest_tile"] in (0, 2, 4) and row["winograd_tile"] == 4  # 2 * 8 * 10 / 3 >= 16
+
+
+def test_max_pool_grad_times_both_pools():
+  mesh = jax.make_mesh((1,), ("data",), devices=jax.devices()[:1])
+  out = bench.max_pool_grad(mesh, reps=1, shape=(2, 9, 12, 4))
+  assert out["flax_ms"] > 0 and out["ours_ms"] > 0
+  assert out["flax_over_ours"] == pytest.approx(out["flax_ms"] / out["ours_ms"])
 
 
 def test_flops_of_a_sharded_program_count_every_device():

@@ -347,23 +347,123 @@ def test_conv_patch_grad_matches_numpy(shape, kernel, stride):
     Conv2d(5, kernel, stride, "nope").init(jax.random.key(0), x)
 
 
+def _numpy_conv3x3(x, w):
+  """Direct 3x3 stride-1 zero-pad-1 cross-correlation in float64 numpy, one tap at a time."""
+  b, h, wd, c = x.shape
+  xp = np.pad(np.asarray(x, np.float64), ((0, 0), (1, 1), (1, 1), (0, 0)))
+  return sum(np.einsum("bhwc,co->bhwo", xp[:, i:i + h, j:j + wd], np.asarray(w, np.float64)[i, j])
+             for i in range(3) for j in range(3))
+
+
+@pytest.mark.parametrize("tile", [2, 4])
+@pytest.mark.parametrize("shape", [(2, 8, 8, 3), (1, 7, 10, 4), (3, 9, 13, 2), (1, 1, 3, 3), (2, 5, 4, 6)])
+def test_winograd_conv_matches_numpy_and_xla(tile, shape):
+  """winograd_conv: values against a float64 numpy direct convolution, both gradients against XLA's own
+  convolution's (HIGHEST precision), on sizes that are and are not multiples of the tile (border tiles
+  cropped), down to a 1x3 map."""
+  from flexloc_jax.nn.backbones import winograd_conv
+  rng = np.random.default_rng(tile)
+  x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+  w = jnp.asarray(rng.normal(size=(3, 3, shape[-1], 5)), jnp.float32)
+  y = winograd_conv(x, w, tile)
+  want = _numpy_conv3x3(x, w)
+  assert y.shape == want.shape and y.dtype == jnp.float32
+  np.testing.assert_allclose(y, want, rtol=0, atol=2e-5 * np.abs(want).max())
+  g = rng.normal(size=want.shape).astype(np.float32)
+  ours = jax.grad(lambda x, w: jnp.sum(winograd_conv(x, w, tile) * g), (0, 1))(x, w)
+  ref = jax.grad(lambda x, w: jnp.sum(_lax_conv(x, w, 1, 1) * g), (0, 1))(x, w)
+  for a, b in zip(ours, ref):
+    np.testing.assert_allclose(a, b, rtol=0, atol=2e-5 * np.abs(np.asarray(b)).max())
+
+
+def test_winograd_conv_is_exact_in_float64():
+  """In float64 the transforms' rounding vanishes: both tiles agree with the direct numpy convolution to
+  ~1e-12, which only the right (A^T, G, B^T) matrices give."""
+  from flexloc_jax.nn.backbones import winograd_conv
+  rng = np.random.default_rng(0)
+  x, w = rng.normal(size=(2, 11, 9, 4)), rng.normal(size=(3, 3, 4, 3))
+  with jax.enable_x64(True):
+    for tile in (2, 4):
+      y = winograd_conv(jnp.asarray(x), jnp.asarray(w), tile)
+      assert y.dtype == jnp.float64
+      np.testing.assert_allclose(np.asarray(y), _numpy_conv3x3(x, w), rtol=0, atol=1e-11)
+
+
+def test_winograd_conv_rejects_bad_tile_and_shapes():
+  from flexloc_jax.nn.backbones import winograd_conv
+  x, w = jnp.zeros((1, 4, 4, 3)), jnp.zeros((3, 3, 3, 2))
+  with pytest.raises(ValueError, match="winograd_conv: tile 3; expected one of"):
+    winograd_conv(x, w, 3)
+  with pytest.raises(ValueError, match=r"winograd_conv: expected x \(B, H, W, C\) and kernel \(3, 3, C, O\)"):
+    winograd_conv(x, jnp.zeros((5, 5, 3, 2)))
+  with pytest.raises(ValueError, match="winograd_conv: expected"):
+    winograd_conv(x[..., :2], w)
+
+
+def test_conv2d_winograd_runs_winograd_only_for_3x3_stride_1():
+  """Conv2d(impl='winograd'): a 3x3 stride-1 conv of a shape winograd_tile gives a tile has no XLA
+  convolution in its program; 3x3 stride 2, 1x1 and 7x7 convs (and a map too small against its channels)
+  are conv_patch_grad's, XLA's convolution forward."""
+  from flexloc_jax.nn.backbones import Conv2d, winograd_tile
+  def has_conv(k, stride, shape):
+    x = jnp.zeros(shape)
+    mdl = Conv2d(4, k, stride, "winograd")
+    v = mdl.init(jax.random.key(0), x)
+    return "conv_general_dilated" in str(jax.make_jaxpr(lambda x: mdl.apply(v, x))(x))
+  assert winograd_tile(2, 16, 16, 3) == 4 and winograd_tile(4, 9, 15, 512) == 0
+  assert not has_conv(3, 1, (2, 16, 16, 3))
+  assert has_conv(3, 2, (2, 16, 16, 3)) and has_conv(1, 1, (2, 16, 16, 3)) and has_conv(7, 2, (2, 16, 16, 3))
+  assert has_conv(3, 1, (1, 2, 2, 64))  # batch * h * w / c = 1/16: tile 0
+
+
+@pytest.mark.parametrize("shape", [(2, 9, 12, 3), (1, 10, 7, 2), (1, 2, 2, 1)])
+def test_max_pool_matches_flax_and_numpy_gradient(shape):
+  """max_pool: nn.max_pool's values (3x3/2 and 2x2/2, -inf padding); its gradient routes each output's
+  cotangent to its window's maximum (a numpy loop over windows, continuous data: no ties), and at a tie
+  it splits it between the tied inputs (the total is kept)."""
+  from flexloc_jax.nn.backbones import max_pool
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+  for window, stride, pad in [(3, 2, 1), (2, 2, 0), (3, 1, 1)]:
+    y = max_pool(x, window, stride, pad)
+    np.testing.assert_array_equal(y, nn.max_pool(x, (window, window), (stride, stride),
+                                                 padding=((pad, pad), (pad, pad))))
+    g = rng.normal(size=y.shape)
+    dx = jax.grad(lambda x: jnp.sum(max_pool(x, window, stride, pad) * g))(x)
+    want = np.zeros(shape)
+    xp = np.pad(np.asarray(x, np.float64), ((0, 0), (pad, pad), (pad, pad), (0, 0)), constant_values=-np.inf)
+    for bi in range(shape[0]):
+      for i in range(y.shape[1]):
+        for j in range(y.shape[2]):
+          for ch in range(shape[3]):
+            win = xp[bi, i * stride:i * stride + window, j * stride:j * stride + window, ch]
+            a, c = np.unravel_index(np.argmax(win), win.shape)
+            want[bi, i * stride + a - pad, j * stride + c - pad, ch] += g[bi, i, j, ch]
+    np.testing.assert_allclose(dx, want, rtol=1e-6, atol=1e-6)
+  tie = jnp.zeros((1, 4, 4, 1))
+  dx = jax.grad(lambda x: jnp.sum(max_pool(x, 3, 2, 1)))(tie)
+  np.testing.assert_allclose(float(dx.sum()), 4.0, rtol=1e-6)  # 4 outputs, each cotangent 1, split in its window
+
+
 def test_conv_patch_grad_with_the_batch_sharded_over_explicit_and_auto_meshes():
-  """conv_patch_grad's filter gradient contracts over the batch: with the batch split over 2 host devices (a
+  """conv_patch_grad's and winograd_conv's filter gradients contract over the batch: with the batch split over 2 host devices (a
   subprocess), on a mesh of Auto axes (the train step's) and of Explicit axes (jax.make_mesh's default), both
   gradients equal the unsharded ones."""
   code = """
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import AxisType, NamedSharding, PartitionSpec as P
-from flexloc_jax.nn.backbones import conv_patch_grad
+from flexloc_jax.nn.backbones import conv_patch_grad, winograd_conv
 rng = np.random.default_rng(0)
 x, w = rng.normal(size=(4, 9, 10, 3)).astype(np.float32), rng.normal(size=(3, 3, 3, 5)).astype(np.float32)
-grad = jax.jit(jax.grad(lambda x, w: jnp.sum(conv_patch_grad(x, w, 2, 1) ** 2), (0, 1)))
-want = grad(x, w)
-for t in (AxisType.Auto, AxisType.Explicit):
-  mesh = jax.make_mesh((2,), ('data',), axis_types=(t,))
-  got = grad(jax.device_put(x, NamedSharding(mesh, P('data'))), jax.device_put(w, NamedSharding(mesh, P())))
-  for a, b in zip(got, want):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+for conv in (lambda x, w: conv_patch_grad(x, w, 2, 1), lambda x, w: winograd_conv(x, w, 4),
+             lambda x, w: winograd_conv(x, w, 2)):
+  grad = jax.jit(jax.grad(lambda x, w: jnp.sum(conv(x, w) ** 2), (0, 1)))
+  want = grad(x, w)
+  for t in (AxisType.Auto, AxisType.Explicit):
+    mesh = jax.make_mesh((2,), ('data',), axis_types=(t,))
+    got = grad(jax.device_put(x, NamedSharding(mesh, P('data'))), jax.device_put(w, NamedSharding(mesh, P())))
+    for a, b in zip(got, want):
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-5 * np.abs(np.asarray(b)).max())
 print('ok')
 """
   env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "PYTHONPATH": ROOT}

@@ -32,7 +32,7 @@ def _conv(features: int, kernel: int, stride: int, name: str, impl: str = "xla")
   return Conv2d(features, kernel, stride, impl, name=name)
 
 
-CONV_IMPLS = ("patches", "xla", "xla_patch_grad")
+CONV_IMPLS = ("patches", "xla", "xla_patch_grad", "winograd")
 
 
 def patch_conv(x: jax.Array, kernel: jax.Array, stride: int, pad: int) -> jax.Array:
@@ -91,21 +91,140 @@ def _conv_patch_grad_bwd(stride, pad, res, dy):
   patches = _patches(x, kh, kw, ho, wo, stride, pad).reshape(b * ho * wo, kh * kw * c)
   # The contraction runs over the batch: with the batch sharded over a mesh of Explicit axes, jax needs the
   # (replicated) output sharding spelled out; under Auto axes or no mesh XLA places it.
-  mesh = jax.typeof(patches).sharding.mesh
-  explicit = any(t == AxisType.Explicit for t in getattr(mesh, "axis_types", ()))
-  kw = {"out_sharding": NamedSharding(mesh, P())} if explicit else {}
+  mesh = _explicit_mesh(patches)
+  kw = {"out_sharding": NamedSharding(mesh, P())} if mesh is not None else {}
   dk = jnp.dot(patches.T, dy.reshape(b * ho * wo, o), **kw).reshape(kernel.shape).astype(kernel.dtype)
   return dx, dk
+
+
+def _explicit_mesh(a: jax.Array):
+  """The mesh `a` is typed on when it has Explicit axes (jax then needs some output shardings spelled out),
+  else None (Auto axes or no mesh: XLA places them)."""
+  mesh = jax.typeof(a).sharding.mesh
+  return mesh if any(t == AxisType.Explicit for t in getattr(mesh, "axis_types", ())) else None
+
+
+def _reshape_carrying(a: jax.Array, shape, src: int, dst: int) -> jax.Array:
+  """a.reshape(shape), where axis `src` of `a` becomes the major part of axis `dst` of the result. On a mesh
+  of Explicit axes the result's sharding is spelled out: `src`'s (the batch's) on `dst`, nothing elsewhere."""
+  mesh = _explicit_mesh(a)
+  if mesh is None:
+    return a.reshape(shape)
+  spec = [None] * len(shape)
+  spec[dst] = jax.typeof(a).sharding.spec[src]
+  return jax.lax.reshape(a, shape, out_sharding=NamedSharding(mesh, P(*spec)))
 
 
 conv_patch_grad.defvjp(_conv_patch_grad_fwd, _conv_patch_grad_bwd)
 
 
+# Winograd minimal filtering F(m x m, 3 x 3) (Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks",
+# 2016): (A^T, G, B^T) for output tiles of m; input tiles are m + 2 wide, overlapping by 2.
+_WINOGRAD = {
+    2: ((1, 1, 1, 0), (0, 1, -1, -1)),
+    4: ((1, 1, 1, 1, 1, 0), (0, 1, -1, 2, -2, 0), (0, 1, 1, 4, 4, 0), (0, 1, -1, 8, -8, 1)),
+}
+_WINOGRAD_G = {
+    2: ((1, 0, 0), (.5, .5, .5), (.5, -.5, .5), (0, 0, 1)),
+    4: ((1 / 4, 0, 0), (-1 / 6, -1 / 6, -1 / 6), (-1 / 6, 1 / 6, -1 / 6), (1 / 24, 1 / 12, 1 / 6),
+        (1 / 24, -1 / 12, 1 / 6), (0, 0, 1)),
+}
+_WINOGRAD_BT = {
+    2: ((1, 0, -1, 0), (0, 1, 1, 0), (0, -1, 1, 0), (0, 1, 0, -1)),
+    4: ((4, 0, -5, 0, 1, 0), (0, -4, -4, 1, 1, 0), (0, 4, -4, -1, 1, 0), (0, -2, -1, 2, 1, 0),
+        (0, 2, -1, -2, 1, 0), (0, 4, 0, -5, 0, 1)),
+}
+WINOGRAD_TILES = tuple(_WINOGRAD)
+
+
+def _combine(matrix, parts: Sequence[jax.Array]) -> jax.Array:
+  """Stack of `matrix @ parts` rows: row r is sum_k matrix[r][k] * parts[k], zero terms skipped, +-1 unscaled
+  (elementwise, so XLA fuses a whole transform into one loop)."""
+  rows = []
+  for coeffs in matrix:
+    acc = None
+    for cf, part in zip(coeffs, parts):
+      if cf == 0:
+        continue
+      term = part if cf == 1 else -part if cf == -1 else part * jnp.asarray(cf, part.dtype)
+      acc = term if acc is None else acc + term
+    rows.append(acc)
+  return jnp.stack(rows)
+
+
+def winograd_conv(x: jax.Array, kernel: jax.Array, tile: int = 4) -> jax.Array:
+  """3x3, stride-1, zero-padding-1 cross-correlation by Winograd's F(tile x tile, 3 x 3): x (B, H, W, C),
+  kernel (3, 3, C, O) -> (B, H, W, O), the values of `lax.conv_general_dilated` up to float rounding.
+
+  Each (tile + 2)^2 input tile and the kernel are transformed (B^T d B and G g G^T, elementwise sums of
+  shifted views), multiplied as (tile + 2)^2 batched matmuls over the channels and transformed back
+  (A^T m A): 16 / 4 = 4 (tile 2) or 36 / 16 = 2.25 (tile 4) multiplies per output pixel and channel pair
+  against the direct form's 9, so 2.25x or 4x fewer matmul FLOPs. The gradients are jax's transposes of
+  the same ops (transforms and batched matmuls again). Float32 error against the direct convolution is ~1e-6
+  (tile 2) and ~1e-5 (tile 4) of the output's scale; in float64 it is exact to rounding
+  (tests/test_models.py). H and W need not be multiples of the tile: the padded border tiles are cropped.
+  """
+  if tile not in _WINOGRAD:
+    raise ValueError(f"winograd_conv: tile {tile}; expected one of {WINOGRAD_TILES}")
+  if x.ndim != 4 or kernel.shape[:2] != (3, 3) or kernel.shape[2] != x.shape[-1]:
+    raise ValueError(f"winograd_conv: expected x (B, H, W, C) and kernel (3, 3, C, O), got {x.shape} and "
+                     f"{kernel.shape}")
+  b, h, w, c = x.shape
+  o, m, alpha = kernel.shape[-1], tile, tile + 2
+  th, tw = -(-h // m), -(-w // m)
+  xp = jnp.pad(x, ((0, 0), (1, 1 + m * th - h), (1, 1 + m * tw - w), (0, 0)))
+
+  def input_transform(a, axis, tiles):  # the alpha windows (stride m) along `axis` -> (alpha, ...) B^T d
+    views = [jax.lax.slice_in_dim(a, k, k + m * (tiles - 1) + 1, m, axis) for k in range(alpha)]
+    return _combine(_WINOGRAD_BT[m], views)
+
+  def kernel_transform(g, axis):  # G g along `axis` -> (alpha, ...)
+    return _combine(_WINOGRAD_G[m], [jax.lax.index_in_dim(g, i, axis, keepdims=False) for i in range(3)])
+
+  # Both transformed operands are laid out (column point, row point, ...), the tiles' (b, i, j) flattened.
+  v = _reshape_carrying(input_transform(input_transform(xp, 1, th), 3, tw), (alpha * alpha, b * th * tw, c), 2, 1)
+  u = kernel_transform(kernel_transform(kernel, 0), 1).reshape(alpha * alpha, c, o)
+  prod = jax.lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))))      # (alpha^2, tiles, O)
+  prod = _reshape_carrying(prod, (alpha, alpha, b, th, tw, o), 1, 2)
+  rows = _combine(_WINOGRAD[m], [prod[:, i] for i in range(alpha)])   # (m rows, alpha cols, b, th, tw, O)
+  y = _combine(_WINOGRAD[m], [rows[:, i] for i in range(alpha)])      # (m cols, m rows, b, th, tw, O)
+  y = _reshape_carrying(y.transpose(2, 3, 1, 4, 0, 5), (b, m * th, m * tw, o), 0, 0)
+  return y[:, :h, :w]
+
+
+def winograd_tile(batch: int, h: int, w: int, c: int) -> int:
+  """The Winograd tile `Conv2d(impl='winograd')` uses for a 3x3 stride-1 conv of a (batch, h, w, c) input;
+  0 for none (`conv_patch_grad` instead). The matmuls shrink with the tile, but the kernel transform and the
+  filter gradient's (tile + 2)^2 x C x O intermediate cost per channel pair, not per pixel, so a map small
+  against its channels takes a smaller tile or none. The thresholds on batch * h * w / c come from timing
+  tiles 0, 2 and 4 on ResNet-18's layers at 3x270x480, batches 4 and 12, fwd + bwd with the batch over 2
+  host devices on a 2-core CPU (bin/bench peer.winograd_layers times them)."""
+  r = batch * h * w / c
+  return 4 if r >= 16 else 2 if r >= 4 else 0
+
+
+def max_pool(x: jax.Array, window: int = 3, stride: int = 2, pad: int = 1) -> jax.Array:
+  """Max pooling of x (B, H, W, C) over window x window, torch's symmetric -inf padding: `nn.max_pool`'s
+  values, as a running maximum of strided views (over W, then H). Its gradient is then elementwise selects
+  that XLA fuses, where `nn.max_pool`'s reduce_window backward is a select_and_scatter, 3.3x slower on XLA
+  CPU for ResNet-18's stem pool (bin/bench peer.max_pool). At a tie inside a window the gradient is split
+  between the tied inputs (`nn.max_pool` gives it all to one); after ReLU, ties at 0 carry no gradient."""
+  b, h, w, c = x.shape
+  ho, wo = (h + 2 * pad - window) // stride + 1, (w + 2 * pad - window) // stride + 1
+  xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)), constant_values=-jnp.inf)
+  def running_max(a, axis, n):
+    views = [jax.lax.slice_in_dim(a, k, k + stride * (n - 1) + 1, stride, axis) for k in range(window)]
+    return functools.reduce(jnp.maximum, views)
+  return running_max(running_max(xp, 2, wo), 1, ho)
+
+
 class Conv2d(nn.Module):
   """Bias-free square convolution with torch's symmetric padding. `impl` picks how it is computed: 'xla'
-  (`lax.conv_general_dilated`), 'patches' (`patch_conv`, one matmul forward and backward) or
-  'xla_patch_grad' (`conv_patch_grad`, XLA's convolution with a matmul filter gradient). Its parameter is
-  `kernel` (k, k, C, O), torchvision's init, so every impl has the same weights as nn.Conv's."""
+  (`lax.conv_general_dilated`), 'patches' (`patch_conv`, one matmul forward and backward), 'xla_patch_grad'
+  (`conv_patch_grad`, XLA's convolution with a matmul filter gradient) or 'winograd' (3x3 stride-1 convs by
+  `winograd_conv` at `winograd_tile`'s tile for the input's shape, every other conv as 'xla_patch_grad').
+  Its parameter is `kernel` (k, k, C, O), torchvision's init, so every impl has the same weights as
+  nn.Conv's."""
   features: int
   kernel_size: int
   stride: int
@@ -117,7 +236,12 @@ class Conv2d(nn.Module):
       raise ValueError(f"{self.name}: conv impl {self.impl!r}; expected one of {CONV_IMPLS}")
     k = self.kernel_size
     kernel = self.param("kernel", _conv_init, (k, k, x.shape[-1], self.features))
-    fn = {"xla": _xla_conv, "patches": patch_conv, "xla_patch_grad": conv_patch_grad}[self.impl]
+    if self.impl == "winograd":
+      tile = winograd_tile(*x.shape) if (k, self.stride) == (3, 1) else 0
+      if tile:
+        return winograd_conv(x, kernel, tile)
+    fn = {"xla": _xla_conv, "patches": patch_conv, "xla_patch_grad": conv_patch_grad,
+          "winograd": conv_patch_grad}[self.impl]
     return fn(x, kernel, self.stride, (k - 1) // 2)
 
 
@@ -125,7 +249,7 @@ class BasicBlock(nn.Module):
   """ResNet basic block; bn1/bn2 are BatchNorm, or CLN when `cln_pairs` (two (B, 2) arrays) is given."""
   features: int
   stride: int = 1
-  conv: str = "xla_patch_grad"
+  conv: str = "winograd"
 
   @nn.compact
   def __call__(self, x, *, train: bool, cln_pairs=None, sample_weight=None):
@@ -148,11 +272,13 @@ class ResNet18(nn.Module):
   `width` is the stem width (64 in torchvision); the stages are width x (1, 2, 4, 8). With `cln` (B, 16, 2)
   every block's bn1/bn2 is a conditional norm (FlexLoc-light); the stem BN and the downsample BNs stay
   BatchNorm. `sample_weight` (B,) keeps masked rows out of the BatchNorm statistics. `conv` is the
-  convolutions' `Conv2d` impl; the default computes the filter gradients as matmuls (`conv_patch_grad`).
+  convolutions' `Conv2d` impl; the default runs the 3x3 stride-1 ones by Winograd (`winograd_conv`) and the
+  rest as XLA's convolution with a matmul filter gradient (`conv_patch_grad`). The stem's max pool is
+  `max_pool` (nn.max_pool's values, a cheaper gradient).
   """
   width: int = 64
   stage_sizes: Sequence[int] = (2, 2, 2, 2)
-  conv: str = "xla_patch_grad"
+  conv: str = "winograd"
 
   NUM_CLN_LAYERS = 16  # 8 blocks x (bn1, bn2)
 
@@ -160,7 +286,7 @@ class ResNet18(nn.Module):
   def __call__(self, x, *, train: bool, cln: Optional[jax.Array] = None, sample_weight=None):
     x = _conv(self.width, 7, 2, "conv1", self.conv)(x)              # (B, H/2, W/2, w)
     x = nn.relu(BatchNorm(name="bn1")(x, train, sample_weight))
-    x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))     # (B, H/4, W/4, w)
+    x = max_pool(x, 3, 2, 1)                                        # (B, H/4, W/4, w)
     layer = 0
     for stage, blocks in enumerate(self.stage_sizes):
       for j in range(blocks):
