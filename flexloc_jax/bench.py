@@ -35,11 +35,11 @@ Everything is measured in one run on this machine, and every ratio is measured s
   peer.conv_ops              XLA's forward, input-gradient and filter-gradient convolution of each ResNet-18
                              layer alone: ms and achieved GFLOP/s (against matmul_peak_flops); `dk_patches`
                              is the filter gradient as `conv_patch_grad` computes it (a matmul)
-  peer.winograd_layers       fwd + bwd of each 3x3 stride-1 ResNet-18 layer as conv_patch_grad (tile 0) and
-                             by Winograd tiles 2 and 4, batches 4 and 12: the fastest against winograd_tile's
+  peer.winograd_layers       fwd + bwd of each 3x3 stride-1 ResNet-18 layer as patch_conv (tile 0),
+                             conv_patch_grad and by Winograd tiles 2 and 4, batches 4 and 12: the fastest against winograd_tile's
   peer.max_pool              the stem's max pool fwd + bwd, flax's (select_and_scatter) against ours
-  S.resnet_conv              (ResNet sizes) condconv step time with model.resnet_conv=xla_patch_grad against
-                             winograd (the default), same dropout draws, stepped in turn
+  S.resnet_conv              (ResNet sizes) condconv step time with model.resnet_conv=xla_patch_grad (dropped
+                             conv encoders run) against the default (winograd, skipped), stepped in turn
 
 A benchmark prints figures; nothing here passes or fails. Medians resist the other jobs of a shared machine.
 """
@@ -62,7 +62,8 @@ from jax.sharding import AxisType
 
 from flexloc_jax import config as config_lib
 from flexloc_jax import models, sharding, train
-from flexloc_jax.nn.backbones import WINOGRAD_TILES, conv_patch_grad, max_pool, winograd_conv, winograd_tile
+from flexloc_jax.nn.backbones import (WINOGRAD_TILES, conv_patch_grad, max_pool, patch_conv, winograd_conv,
+                                      winograd_tile)
 
 VARIANTS = {"early": "none", "condconv": "condconv", "cln": "cln", "late": "late"}
 BATCH = {"tiny": 4, "cpu": 32, "paper": 4}  # train batch per size (paper: a small batch on a CPU)
@@ -549,8 +550,8 @@ def resnet18_conv_ops(mesh, reps: int = 5, convs=RESNET18_CONVS) -> dict:
 
 
 def winograd_layers(mesh, batches=(4, 12), reps: int = 5, convs=RESNET18_CONVS) -> dict:
-  """fwd + bwd (both gradients) of each ResNet-18 3x3 stride-1 layer at 3x270x480 as `conv_patch_grad`
-  (tile 0) and as `winograd_conv` with tiles 2 and 4, the batch sharded over `mesh`, in turn (median ms), with
+  """fwd + bwd (both gradients) of each ResNet-18 3x3 stride-1 layer at 3x270x480 as `patch_conv` (tile 0,
+  what Conv2d(impl='winograd') runs at tile 0), `conv_patch_grad` and `winograd_conv` with tiles 2 and 4, the batch sharded over `mesh`, in turn (median ms), with
   the tile `winograd_tile` picks: the data behind its thresholds. Batch 4 is the peer's, 12 a paper train
   step's camera batch (4 samples x 3 nodes)."""
   batch_sh, rep = sharding.batch_sharding(mesh), sharding.replicated(mesh)
@@ -562,7 +563,8 @@ def winograd_layers(mesh, batches=(4, 12), reps: int = 5, convs=RESNET18_CONVS) 
       rng = np.random.default_rng(0)
       x = jax.device_put(rng.standard_normal((b, h, w, c), np.float32), batch_sh)
       kern = jax.device_put(rng.standard_normal((3, 3, c, o), np.float32) * 0.05, rep)
-      convs = {0: lambda x, kern: conv_patch_grad(x, kern, 1, 1)}
+      convs = {0: lambda x, kern: patch_conv(x, kern, 1, 1),
+               "patch_grad": lambda x, kern: conv_patch_grad(x, kern, 1, 1)}
       convs.update({t: functools.partial(winograd_conv, tile=t) for t in WINOGRAD_TILES})
       fns = {t: jax.jit(jax.grad(lambda x, kern, f=f: jnp.sum(f(x, kern) ** 2), argnums=(0, 1)))
              for t, f in convs.items()}
@@ -575,8 +577,9 @@ def winograd_layers(mesh, batches=(4, 12), reps: int = 5, convs=RESNET18_CONVS) 
           _block(f(x, kern))
           times[t].append(time.perf_counter() - t0)
       med = {t: float(np.median(v)) * 1e3 for t, v in times.items()}
-      out[f"{name}_b{b}"] = {**{f"tile{t}_ms": v for t, v in med.items()}, "fastest_tile": min(med, key=med.get),
-                             "winograd_tile": winograd_tile(b, h, w, c)}
+      tiles = {t: v for t, v in med.items() if t != "patch_grad"}
+      out[f"{name}_b{b}"] = {**{f"tile{t}_ms": v for t, v in tiles.items()}, "patch_grad_ms": med["patch_grad"],
+                             "fastest_tile": min(tiles, key=tiles.get), "winograd_tile": winograd_tile(b, h, w, c)}
   return out
 
 
@@ -604,11 +607,17 @@ def max_pool_grad(mesh, reps: int = 7, shape=(4, 135, 240, 64)) -> dict:
 
 
 def resnet_conv(size: str, steps: int = 8) -> dict:
-  """condconv train steps with the ResNets' 3x3 stride-1 convs by Winograd (`model.resnet_conv=winograd`,
-  the default) and as `xla_patch_grad` (the former default), stepped in turn on the same dropout draws;
-  median step time of each over all but the first two steps."""
-  variants = {impl: _Variant("condconv", size, BATCH[size], {"resnet_conv": impl})
-              for impl in ("xla_patch_grad", "winograd")}
+  """condconv train steps with the ResNets' default convolutions (`model.resnet_conv=winograd`, dropped conv
+  encoders skipped) and the former default (`xla_patch_grad`, dropped conv encoders run), stepped in turn on
+  the same dropout draws; median step time of each over all but the first two steps. The config must be
+  the default one (asserted)."""
+  variants = {"xla_patch_grad": _Variant("condconv", size, BATCH[size],
+                                         {"resnet_conv": "xla_patch_grad", "skip_dropped_convs": False}),
+              "winograd": _Variant("condconv", size, BATCH[size])}
+  spec = variants["winograd"].model.spec
+  if (spec.resnet_conv, spec.skip_dropped_convs) != ("winograd", True):
+    raise ValueError(f"bench.resnet_conv: expected the default resnet_conv=winograd with skip_dropped_convs, "
+                     f"got {spec.resnet_conv!r}, {spec.skip_dropped_convs}")
   times = _step_in_turn(variants, steps)
   med = {k: float(np.median(t[2:])) for k, t in times.items()}
   return {"steps": steps, "patch_grad_s": med["xla_patch_grad"], "winograd_s": med["winograd"],

@@ -116,14 +116,14 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.cov_init_std_cm = 50.0 if size == "cpu" else 0.0
   m.imagenet_weights = ""            # torchvision ResNet-18 state dict (.safetensors or .pth) for camera/depth.
   m.skip_dropped = True              # Skip a modality's encoder (lax.cond) when no sample of the batch has it.
-  # ... also for convolutional backbones. XLA CPU runs its own filter-gradient convolution inside a
-  # conditional 7-16x slower (models.ModelSpec.skips), so on only where no conv backward pays that: the
-  # SmallCNN's patch_conv (1.05x under lax.cond, bin/bench conv_under_cond; skipping made the cpu condconv
-  # step 1.20x faster). Not the ResNets: with their filter gradients as matmuls (resnet_conv=xla_patch_grad,
-  # the default before winograd) skipping made the paper condconv step 1.15x faster on average (3.50 -> 3.03 s, 14 steps on the same
-  # draws) but a step with every modality 1.7x slower (3.3-3.7 -> 5.7-6.2 s), the steps bimodal (0.5-6.5 s)
-  # and evaluation pays the conditional too; opt in with True (README Performance).
-  m.skip_dropped_convs = m.image_backbone == "cnn" and m.cnn_conv == "patches"
+  # ... also for convolutional backbones. XLA CPU runs its own convolutions' backward inside a conditional
+  # 7-16x slower (models.ModelSpec.skips), so on only where no XLA convolution runs: the SmallCNN's
+  # patch_conv (1.05x under lax.cond, bin/bench conv_under_cond; skipping made the cpu condconv step 1.20x
+  # faster) and the ResNets' winograd impl (Winograd + patch_conv: paper condconv step 1.32x faster on
+  # average, 12 steps on the same draws, and a step with every modality no slower, 2.09 -> 1.96 s; under
+  # resnet_conv=xla_patch_grad skipping made that step 1.7x slower, so it stays off there).
+  m.skip_dropped_convs = ((m.image_backbone == "cnn" and m.cnn_conv == "patches")
+                          or (m.image_backbone == "resnet18" and m.resnet_conv == "winograd"))
   # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.
   m.late_mean_scale_cm = (400.0, 250.0, 600.0)  # Local-frame (x, y, z) mean range in cm: nodes 2-3 m out, pitched
                                                 # down, see the car up to ~6 m ahead and ~2.5 m below.

@@ -728,8 +728,8 @@ FINDINGS = """## What we found and changed
 - **Speed fix that made the budget possible:** XLA's CPU backend runs its own convolution's backward inside
   `lax.cond` 15-20x slower than outside it, so dropped modalities' encoders are skipped only where that does not
   apply (`model.skip_dropped_convs`, README Performance): at cpu size the SmallCNN's convolutions are matmuls
-  (`model.cnn_conv=patches`) and its dropped camera and depth encoders are skipped; the paper-size ResNets always
-  run.
+  (`model.cnn_conv=patches`) and its dropped camera and depth encoders are skipped (the paper-size ResNets are
+  skipped too since their default convolutions became Winograd + matmuls, `model.resnet_conv=winograd`).
 - **Evaluation bug found by the second attempt:** a cpu CLN model has no BatchNorm anywhere (its SmallCNN norms
   are conditional, the ViTs use LayerNorm); its checkpoints held an empty `batch_stats` that bin/evaluate's
   restore template lacked, so every CLN run failed to evaluate. Fixed in `models.init_variables` (test in

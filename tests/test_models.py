@@ -222,7 +222,7 @@ def test_skipping_dropped_modalities_changes_nothing(cond, image_backbone):
   for skip in (True, False):
     cfg = config_lib.get_config(cond, "tiny")
     cfg.model.skip_dropped, cfg.model.image_backbone, cfg.model.image_patch = skip, image_backbone, (8, 8)
-    cfg.model.skip_dropped_convs = skip  # the conv path under cond too (off by default: slow on CPU)
+    cfg.model.skip_dropped_convs = skip  # the conv path under cond too (the configs' default where no XLA conv runs)
     model = models.build_model(cfg)
     variables = models.init_variables(model, jax.random.key(0), cfg)
     inputs, pose, mask = _random_batch(cfg)
@@ -400,20 +400,29 @@ def test_winograd_conv_rejects_bad_tile_and_shapes():
     winograd_conv(x[..., :2], w)
 
 
-def test_conv2d_winograd_runs_winograd_only_for_3x3_stride_1():
-  """Conv2d(impl='winograd'): a 3x3 stride-1 conv of a shape winograd_tile gives a tile has no XLA
-  convolution in its program; 3x3 stride 2, 1x1 and 7x7 convs (and a map too small against its channels)
-  are conv_patch_grad's, XLA's convolution forward."""
-  from flexloc_jax.nn.backbones import Conv2d, winograd_tile
-  def has_conv(k, stride, shape):
-    x = jnp.zeros(shape)
-    mdl = Conv2d(4, k, stride, "winograd")
+def test_conv2d_winograd_runs_winograd_only_for_3x3_stride_1(monkeypatch):
+  """Conv2d(impl='winograd'): a 3x3 stride-1 conv of a shape winograd_tile gives a tile goes through
+  winograd_conv at that tile; 3x3 stride 2, 1x1 and 7x7 convs (and a map too small against its channels) are
+  patch_conv's; no program of the impl has an XLA convolution."""
+  from flexloc_jax.nn import backbones
+  calls = []
+  real = backbones.winograd_conv
+  monkeypatch.setattr(backbones, "winograd_conv", lambda x, k, tile: calls.append(tile) or real(x, k, tile))
+
+  def run(k, stride, shape):
+    calls.clear()
+    x = jnp.asarray(np.random.default_rng(0).normal(size=shape), jnp.float32)
+    mdl = backbones.Conv2d(4, k, stride, "winograd")
     v = mdl.init(jax.random.key(0), x)
-    return "conv_general_dilated" in str(jax.make_jaxpr(lambda x: mdl.apply(v, x))(x))
-  assert winograd_tile(2, 16, 16, 3) == 4 and winograd_tile(4, 9, 15, 512) == 0
-  assert not has_conv(3, 1, (2, 16, 16, 3))
-  assert has_conv(3, 2, (2, 16, 16, 3)) and has_conv(1, 1, (2, 16, 16, 3)) and has_conv(7, 2, (2, 16, 16, 3))
-  assert has_conv(3, 1, (1, 2, 2, 64))  # batch * h * w / c = 1/16: tile 0
+    assert "conv_general_dilated" not in str(jax.make_jaxpr(lambda x: mdl.apply(v, x))(x))
+    np.testing.assert_allclose(mdl.apply(v, x), _lax_conv(x, v["params"]["kernel"], stride, (k - 1) // 2),
+                               rtol=1e-4, atol=1e-4)
+    return list(calls)
+  assert backbones.winograd_tile(2, 16, 16, 3) == 4 and backbones.winograd_tile(4, 9, 15, 512) == 0
+  assert run(3, 1, (2, 16, 16, 3))[0] == 4
+  assert run(3, 1, (1, 4, 4, 3))[0] == 2   # 16 / 3 = 5.3: tile 2
+  assert run(3, 2, (2, 16, 16, 3)) == [] and run(1, 1, (2, 16, 16, 3)) == [] and run(7, 2, (2, 16, 16, 3)) == []
+  assert run(3, 1, (1, 2, 2, 64)) == []    # batch * h * w / c = 1/16: tile 0
 
 
 @pytest.mark.parametrize("shape", [(2, 9, 12, 3), (1, 10, 7, 2), (1, 2, 2, 1)])

@@ -194,7 +194,7 @@ def winograd_conv(x: jax.Array, kernel: jax.Array, tile: int = 4) -> jax.Array:
 
 def winograd_tile(batch: int, h: int, w: int, c: int) -> int:
   """The Winograd tile `Conv2d(impl='winograd')` uses for a 3x3 stride-1 conv of a (batch, h, w, c) input;
-  0 for none (`conv_patch_grad` instead). The matmuls shrink with the tile, but the kernel transform and the
+  0 for none (`patch_conv` instead). The matmuls shrink with the tile, but the kernel transform and the
   filter gradient's (tile + 2)^2 x C x O intermediate cost per channel pair, not per pixel, so a map small
   against its channels takes a smaller tile or none. The thresholds on batch * h * w / c come from timing
   tiles 0, 2 and 4 on ResNet-18's layers at 3x270x480, batches 4 and 12, fwd + bwd with the batch over 2
@@ -222,7 +222,8 @@ class Conv2d(nn.Module):
   """Bias-free square convolution with torch's symmetric padding. `impl` picks how it is computed: 'xla'
   (`lax.conv_general_dilated`), 'patches' (`patch_conv`, one matmul forward and backward), 'xla_patch_grad'
   (`conv_patch_grad`, XLA's convolution with a matmul filter gradient) or 'winograd' (3x3 stride-1 convs by
-  `winograd_conv` at `winograd_tile`'s tile for the input's shape, every other conv as 'xla_patch_grad').
+  `winograd_conv` at `winograd_tile`'s tile for the input's shape, every other conv as 'patches': no XLA
+  convolution at all, so the backbone is as fast inside `lax.cond`, see ModelSpec.skips).
   Its parameter is `kernel` (k, k, C, O), torchvision's init, so every impl has the same weights as
   nn.Conv's."""
   features: int
@@ -241,7 +242,7 @@ class Conv2d(nn.Module):
       if tile:
         return winograd_conv(x, kernel, tile)
     fn = {"xla": _xla_conv, "patches": patch_conv, "xla_patch_grad": conv_patch_grad,
-          "winograd": conv_patch_grad}[self.impl]
+          "winograd": patch_conv}[self.impl]
     return fn(x, kernel, self.stride, (k - 1) // 2)
 
 
@@ -273,7 +274,7 @@ class ResNet18(nn.Module):
   every block's bn1/bn2 is a conditional norm (FlexLoc-light); the stem BN and the downsample BNs stay
   BatchNorm. `sample_weight` (B,) keeps masked rows out of the BatchNorm statistics. `conv` is the
   convolutions' `Conv2d` impl; the default runs the 3x3 stride-1 ones by Winograd (`winograd_conv`) and the
-  rest as XLA's convolution with a matmul filter gradient (`conv_patch_grad`). The stem's max pool is
+  rest as one matmul each (`patch_conv`). The stem's max pool is
   `max_pool` (nn.max_pool's values, a cheaper gradient).
   """
   width: int = 64
