@@ -563,11 +563,11 @@ def winograd_layers(mesh, batches=(4, 12), reps: int = 5, convs=RESNET18_CONVS) 
       rng = np.random.default_rng(0)
       x = jax.device_put(rng.standard_normal((b, h, w, c), np.float32), batch_sh)
       kern = jax.device_put(rng.standard_normal((3, 3, c, o), np.float32) * 0.05, rep)
-      convs = {0: lambda x, kern: patch_conv(x, kern, 1, 1),
+      impls = {0: lambda x, kern: patch_conv(x, kern, 1, 1),
                "patch_grad": lambda x, kern: conv_patch_grad(x, kern, 1, 1)}
-      convs.update({t: functools.partial(winograd_conv, tile=t) for t in WINOGRAD_TILES})
+      impls.update({t: functools.partial(winograd_conv, tile=t) for t in WINOGRAD_TILES})
       fns = {t: jax.jit(jax.grad(lambda x, kern, f=f: jnp.sum(f(x, kern) ** 2), argnums=(0, 1)))
-             for t, f in convs.items()}
+             for t, f in impls.items()}
       times = {t: [] for t in fns}
       for t, f in fns.items():
         _block(f(x, kern))

@@ -116,12 +116,13 @@ def test_resnet18_conv_ops_times_the_three_convolutions():
 
 
 def test_winograd_layers_times_every_tile_of_3x3_stride_1_layers():
-  """bench.winograd_layers on small layers: each 3x3 stride-1 layer gets tiles 0 (conv_patch_grad), 2 and 4
-  timed and the rule's pick; other layers are left out."""
+  """bench.winograd_layers on small layers and two batches: each 3x3 stride-1 layer gets tiles 0
+  (patch_conv), 2 and 4 and conv_patch_grad timed, and the rule's pick; other layers are left out."""
   mesh = jax.make_mesh((1,), ("data",), devices=jax.devices()[:1])
-  out = bench.winograd_layers(mesh, batches=(2,), reps=1,
+  out = bench.winograd_layers(mesh, batches=(2, 1), reps=1,
                               convs=(("s1", 8, 10, 3, 4, 3, 1), ("s2", 8, 10, 3, 4, 3, 2)))
-  assert list(out) == ["s1_b2"]
+  assert list(out) == ["s1_b2", "s1_b1"]
+  assert out["s1_b1"]["winograd_tile"] == 4 and out["s1_b1"]["patch_grad_ms"] > 0
   row = out["s1_b2"]
   assert all(row[f"tile{t}_ms"] > 0 for t in (0, 2, 4))
   assert row["fastest_tile"] in (0, 2, 4) and row["winograd_tile"] == 4  # 2 * 8 * 10 / 3 >= 16
