@@ -402,8 +402,8 @@ def test_winograd_conv_rejects_bad_tile_and_shapes():
 
 def test_conv2d_winograd_runs_winograd_only_for_3x3_stride_1(monkeypatch):
   """Conv2d(impl='winograd'): a 3x3 stride-1 conv of a shape winograd_tile gives a tile goes through
-  winograd_conv at that tile; 3x3 stride 2, 1x1 and 7x7 convs (and a map too small against its channels) are
-  patch_conv's; no program of the impl has an XLA convolution."""
+  winograd_conv at that tile; 3x3 stride-2 and 1x1 convs (and a map too small against its channels) are
+  patch_conv's (no XLA convolution), a 7x7 conv conv_patch_grad's (XLA's forward convolution)."""
   from flexloc_jax.nn import backbones
   calls = []
   real = backbones.winograd_conv
@@ -414,7 +414,7 @@ def test_conv2d_winograd_runs_winograd_only_for_3x3_stride_1(monkeypatch):
     x = jnp.asarray(np.random.default_rng(0).normal(size=shape), jnp.float32)
     mdl = backbones.Conv2d(4, k, stride, "winograd")
     v = mdl.init(jax.random.key(0), x)
-    assert "conv_general_dilated" not in str(jax.make_jaxpr(lambda x: mdl.apply(v, x))(x))
+    assert ("conv_general_dilated" in str(jax.make_jaxpr(lambda x: mdl.apply(v, x))(x))) == (k > 3)
     np.testing.assert_allclose(mdl.apply(v, x), _lax_conv(x, v["params"]["kernel"], stride, (k - 1) // 2),
                                rtol=1e-4, atol=1e-4)
     return list(calls)

@@ -222,8 +222,9 @@ class Conv2d(nn.Module):
   """Bias-free square convolution with torch's symmetric padding. `impl` picks how it is computed: 'xla'
   (`lax.conv_general_dilated`), 'patches' (`patch_conv`, one matmul forward and backward), 'xla_patch_grad'
   (`conv_patch_grad`, XLA's convolution with a matmul filter gradient) or 'winograd' (3x3 stride-1 convs by
-  `winograd_conv` at `winograd_tile`'s tile for the input's shape, every other conv as 'patches': no XLA
-  convolution at all, so the backbone is as fast inside `lax.cond`, see ModelSpec.skips).
+  `winograd_conv` at `winograd_tile`'s tile for the input's shape, the other 3x3 and 1x1 convs as 'patches'
+  and larger kernels (the stem) as 'xla_patch_grad': no XLA convolution backward except the stem's input
+  gradient, which nothing needs, so the ResNet is about as fast inside `lax.cond`, see ModelSpec.skips).
   Its parameter is `kernel` (k, k, C, O), torchvision's init, so every impl has the same weights as
   nn.Conv's."""
   features: int
@@ -241,8 +242,10 @@ class Conv2d(nn.Module):
       tile = winograd_tile(*x.shape) if (k, self.stride) == (3, 1) else 0
       if tile:
         return winograd_conv(x, kernel, tile)
+    # 'winograd' runs kernels over 3x3 (the ResNet stem) as conv_patch_grad: their patch matrix would be
+    # k^2 C / stride^2 times the input (37x the image for the 7x7/2 stem, 3.7 GB at a paper eval batch).
     fn = {"xla": _xla_conv, "patches": patch_conv, "xla_patch_grad": conv_patch_grad,
-          "winograd": patch_conv}[self.impl]
+          "winograd": conv_patch_grad if k > 3 else patch_conv}[self.impl]
     return fn(x, kernel, self.stride, (k - 1) // 2)
 
 
@@ -273,8 +276,8 @@ class ResNet18(nn.Module):
   `width` is the stem width (64 in torchvision); the stages are width x (1, 2, 4, 8). With `cln` (B, 16, 2)
   every block's bn1/bn2 is a conditional norm (FlexLoc-light); the stem BN and the downsample BNs stay
   BatchNorm. `sample_weight` (B,) keeps masked rows out of the BatchNorm statistics. `conv` is the
-  convolutions' `Conv2d` impl; the default runs the 3x3 stride-1 ones by Winograd (`winograd_conv`) and the
-  rest as one matmul each (`patch_conv`). The stem's max pool is
+  convolutions' `Conv2d` impl; the default runs the 3x3 stride-1 ones by Winograd (`winograd_conv`), the
+  other 3x3 and 1x1 ones as one matmul each (`patch_conv`) and the stem as `conv_patch_grad`. The stem's max pool is
   `max_pool` (nn.max_pool's values, a cheaper gradient).
   """
   width: int = 64
