@@ -103,7 +103,8 @@ class ModelSpec:
     96 ms -> 1962 ms, ResNet-18 width 16 311 ms -> 4533 ms; paper-size ResNet-18, 3 images, 1.7 s -> 27 s),
     far more than the half of the steps it saves. The slow ops are XLA's convolutions: the SmallCNN's
     `patch_conv` (a matmul) is not affected (1.05x), nor is the ResNet's default 'winograd' impl (Winograd
-    and patch_conv: ResNet-18 fwd + bwd 1.03x under `lax.cond`), so the configs turn it on for those. The
+    and patch_conv, the stem's forward XLA's: a paper condconv step with every modality no slower with
+    skipping on, README Performance), so the configs turn it on for those. The
     ResNet's `conv_patch_grad` (XLA's convolution, its filter gradient a matmul) is 1.26x slower under
     `lax.cond` alone (12 paper-size images over 2 devices), a whole paper step with every modality 1.7x, so
     it stays off there (config.py gives the measurements)."""
