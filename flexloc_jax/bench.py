@@ -36,7 +36,8 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              layer alone: ms and achieved GFLOP/s (against matmul_peak_flops); `dk_patches`
                              is the filter gradient as `conv_patch_grad` computes it (a matmul)
   peer.winograd_layers       fwd + bwd of each 3x3 stride-1 ResNet-18 layer as patch_conv (tile 0),
-                             conv_patch_grad and by Winograd tiles 2 and 4, batches 4 and 12: the fastest against winograd_tile's
+                             conv_patch_grad and by Winograd tiles 2 and 4, batches 4 and 12: the fastest
+                             tile against winograd_tile's pick
   peer.max_pool              the stem's max pool fwd + bwd, flax's (select_and_scatter) against ours
   S.resnet_conv              (ResNet sizes) condconv step time with model.resnet_conv=xla_patch_grad (dropped
                              conv encoders run) against the default (winograd, skipped), stepped in turn
@@ -549,11 +550,24 @@ def resnet18_conv_ops(mesh, reps: int = 5, convs=RESNET18_CONVS) -> dict:
   return out
 
 
+def _median_ms_in_turn(fns: dict, args: tuple, reps: int) -> dict:
+  """Each of `fns` called on `args` once (compile), then `reps` times in turn; the median ms of each."""
+  for f in fns.values():
+    _block(f(*args))
+  times = {k: [] for k in fns}
+  for _ in range(reps):
+    for k, f in fns.items():
+      t0 = time.perf_counter()
+      _block(f(*args))
+      times[k].append(time.perf_counter() - t0)
+  return {k: float(np.median(v)) * 1e3 for k, v in times.items()}
+
+
 def winograd_layers(mesh, batches=(4, 12), reps: int = 5, convs=RESNET18_CONVS) -> dict:
   """fwd + bwd (both gradients) of each ResNet-18 3x3 stride-1 layer at 3x270x480 as `patch_conv` (tile 0,
-  what Conv2d(impl='winograd') runs at tile 0), `conv_patch_grad` and `winograd_conv` with tiles 2 and 4, the batch sharded over `mesh`, in turn (median ms), with
-  the tile `winograd_tile` picks: the data behind its thresholds. Batch 4 is the peer's, 12 a paper train
-  step's camera batch (4 samples x 3 nodes)."""
+  what Conv2d(impl='winograd') runs at tile 0), `conv_patch_grad` and `winograd_conv` with tiles 2 and 4,
+  the batch sharded over `mesh`, in turn (median ms), with the tile `winograd_tile` picks: the data behind
+  its thresholds. Batch 4 is the peer's, 12 a paper train step's camera batch (4 samples x 3 nodes)."""
   batch_sh, rep = sharding.batch_sharding(mesh), sharding.replicated(mesh)
   out = {}
   for b in batches:
@@ -568,15 +582,7 @@ def winograd_layers(mesh, batches=(4, 12), reps: int = 5, convs=RESNET18_CONVS) 
       impls.update({t: functools.partial(winograd_conv, tile=t) for t in WINOGRAD_TILES})
       fns = {t: jax.jit(jax.grad(lambda x, kern, f=f: jnp.sum(f(x, kern) ** 2), argnums=(0, 1)))
              for t, f in impls.items()}
-      times = {t: [] for t in fns}
-      for t, f in fns.items():
-        _block(f(x, kern))
-      for _ in range(reps):
-        for t, f in fns.items():
-          t0 = time.perf_counter()
-          _block(f(x, kern))
-          times[t].append(time.perf_counter() - t0)
-      med = {t: float(np.median(v)) * 1e3 for t, v in times.items()}
+      med = _median_ms_in_turn(fns, (x, kern), reps)
       tiles = {t: v for t, v in med.items() if t != "patch_grad"}
       out[f"{name}_b{b}"] = {**{f"tile{t}_ms": v for t, v in tiles.items()}, "patch_grad_ms": med["patch_grad"],
                              "fastest_tile": min(tiles, key=tiles.get), "winograd_tile": winograd_tile(b, h, w, c)}
@@ -594,15 +600,7 @@ def max_pool_grad(mesh, reps: int = 7, shape=(4, 135, 240, 64)) -> dict:
   pools = {"flax": lambda x: flax_nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1))),
            "ours": lambda x: max_pool(x, 3, 2, 1)}
   fns = {k: jax.jit(jax.grad(lambda x, f=f: jnp.sum(f(x) ** 2))) for k, f in pools.items()}
-  for f in fns.values():
-    _block(f(x))
-  times = {k: [] for k in fns}
-  for _ in range(reps):
-    for k, f in fns.items():
-      t0 = time.perf_counter()
-      _block(f(x))
-      times[k].append(time.perf_counter() - t0)
-  med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
+  med = _median_ms_in_turn(fns, (x,), reps)
   return {"flax_ms": med["flax"], "ours_ms": med["ours"], "flax_over_ours": med["flax"] / med["ours"]}
 
 

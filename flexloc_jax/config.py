@@ -77,9 +77,9 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   m.resnet_width = {"tiny": 8, "cpu": 16, "paper": 64}[size]  # Stem width; stages are 1x, 2x, 4x, 8x.
   m.resnet_frozen_stages = 2 if paper else 0  # Frozen: stem + layer1..layerK (reference freezes K=2).
   m.resnet_features = 8 * m.resnet_width      # Output feature width (512 at paper size).
-  # ResNet-18 conv: winograd (3x3 stride-1 convs by Winograd F(4x4 or 2x2, 3x3), the others as
-  # xla_patch_grad: paper condconv train step 1.135x faster, bin/bench peer) | xla_patch_grad (XLA's
-  # convolution, filter gradient as one patch matmul) | xla | patches; the same parameters.
+  # ResNet-18 conv: winograd (3x3 stride-1 convs by Winograd F(4x4 or 2x2, 3x3), the other 3x3 and 1x1 as
+  # patches, the stem as xla_patch_grad: ResNet-18 fwd+bwd 1.37x faster than xla_patch_grad, bin/bench peer)
+  # | xla_patch_grad (XLA's convolution, filter gradient as one patch matmul) | xla | patches; same parameters.
   m.resnet_conv = "winograd"
   # Transformer backbones (radar ViT, audio encoder).
   m.vit_dim = {"tiny": 16, "cpu": 64, "paper": 128}[size]     # Token width.
@@ -119,9 +119,9 @@ def get_config(conditioning: str, arg: str | None = None) -> ml_collections.Conf
   # ... also for convolutional backbones. XLA CPU runs its own convolutions' backward inside a conditional
   # 7-16x slower (models.ModelSpec.skips), so on only where no XLA convolution runs: the SmallCNN's
   # patch_conv (1.05x under lax.cond, bin/bench conv_under_cond; skipping made the cpu condconv step 1.20x
-  # faster) and the ResNets' winograd impl (Winograd + patch_conv: paper condconv step 1.32x faster on
-  # average, 12 steps on the same draws, and a step with every modality no slower, 2.09 -> 1.96 s; under
-  # resnet_conv=xla_patch_grad skipping made that step 1.7x slower, so it stays off there).
+  # faster) and the ResNets' winograd impl (only the stem's forward is XLA's: paper condconv step 1.73x
+  # faster on average, 8 steps on the same draws, and a step with every modality no slower; under
+  # resnet_conv=xla_patch_grad skipping made that step 1.7x slower, so it stays off there; README Performance).
   m.skip_dropped_convs = ((m.image_backbone == "cnn" and m.cnn_conv == "patches")
                           or (m.image_backbone == "resnet18" and m.resnet_conv == "winograd"))
   # Late fusion (conditioning == 'late'): per-view local 3-D Gaussians.

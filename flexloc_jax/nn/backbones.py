@@ -137,6 +137,12 @@ _WINOGRAD_BT = {
 WINOGRAD_TILES = tuple(_WINOGRAD)
 
 
+def _strided_views(a: jax.Array, axis: int, count: int, n: int, stride: int) -> list:
+  """The `count` views of `a` along `axis` that start at 0, 1, ..., count - 1, each `n` long with `stride`
+  (view k, element i is a[k + stride * i]): the windows of a pool or of Winograd's input tiles."""
+  return [jax.lax.slice_in_dim(a, k, k + stride * (n - 1) + 1, stride, axis) for k in range(count)]
+
+
 def _combine(matrix, parts: Sequence[jax.Array]) -> jax.Array:
   """Stack of `matrix @ parts` rows: row r is sum_k matrix[r][k] * parts[k], zero terms skipped, +-1 unscaled
   (elementwise, so XLA fuses a whole transform into one loop)."""
@@ -175,14 +181,14 @@ def winograd_conv(x: jax.Array, kernel: jax.Array, tile: int = 4) -> jax.Array:
   xp = jnp.pad(x, ((0, 0), (1, 1 + m * th - h), (1, 1 + m * tw - w), (0, 0)))
 
   def input_transform(a, axis, tiles):  # the alpha windows (stride m) along `axis` -> (alpha, ...) B^T d
-    views = [jax.lax.slice_in_dim(a, k, k + m * (tiles - 1) + 1, m, axis) for k in range(alpha)]
-    return _combine(_WINOGRAD_BT[m], views)
+    return _combine(_WINOGRAD_BT[m], _strided_views(a, axis, alpha, tiles, m))
 
   def kernel_transform(g, axis):  # G g along `axis` -> (alpha, ...)
     return _combine(_WINOGRAD_G[m], [jax.lax.index_in_dim(g, i, axis, keepdims=False) for i in range(3)])
 
   # Both transformed operands are laid out (column point, row point, ...), the tiles' (b, i, j) flattened.
-  v = _reshape_carrying(input_transform(input_transform(xp, 1, th), 3, tw), (alpha * alpha, b * th * tw, c), 2, 1)
+  v = input_transform(input_transform(xp, 1, th), 3, tw)
+  v = _reshape_carrying(v, (alpha * alpha, b * th * tw, c), 2, 1)
   u = kernel_transform(kernel_transform(kernel, 0), 1).reshape(alpha * alpha, c, o)
   prod = jax.lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))))      # (alpha^2, tiles, O)
   prod = _reshape_carrying(prod, (alpha, alpha, b, th, tw, o), 1, 2)
@@ -206,15 +212,14 @@ def winograd_tile(batch: int, h: int, w: int, c: int) -> int:
 def max_pool(x: jax.Array, window: int = 3, stride: int = 2, pad: int = 1) -> jax.Array:
   """Max pooling of x (B, H, W, C) over window x window, torch's symmetric -inf padding: `nn.max_pool`'s
   values, as a running maximum of strided views (over W, then H). Its gradient is then elementwise selects
-  that XLA fuses, where `nn.max_pool`'s reduce_window backward is a select_and_scatter, 3.3x slower on XLA
-  CPU for ResNet-18's stem pool (bin/bench peer.max_pool). At a tie inside a window the gradient is split
+  that XLA fuses, where `nn.max_pool`'s reduce_window backward is a select_and_scatter, 4.3x slower on XLA
+  CPU for ResNet-18's stem pool (fwd + bwd, bin/bench peer.max_pool). At a tie inside a window the gradient is split
   between the tied inputs (`nn.max_pool` gives it all to one); after ReLU, ties at 0 carry no gradient."""
   b, h, w, c = x.shape
   ho, wo = (h + 2 * pad - window) // stride + 1, (w + 2 * pad - window) // stride + 1
   xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)), constant_values=-jnp.inf)
   def running_max(a, axis, n):
-    views = [jax.lax.slice_in_dim(a, k, k + stride * (n - 1) + 1, stride, axis) for k in range(window)]
-    return functools.reduce(jnp.maximum, views)
+    return functools.reduce(jnp.maximum, _strided_views(a, axis, window, n, stride))
   return running_max(running_max(xp, 2, wo), 1, ho)
 
 
@@ -242,10 +247,11 @@ class Conv2d(nn.Module):
       tile = winograd_tile(*x.shape) if (k, self.stride) == (3, 1) else 0
       if tile:
         return winograd_conv(x, kernel, tile)
-    # 'winograd' runs kernels over 3x3 (the ResNet stem) as conv_patch_grad: their patch matrix would be
-    # k^2 C / stride^2 times the input (37x the image for the 7x7/2 stem, 3.7 GB at a paper eval batch).
-    fn = {"xla": _xla_conv, "patches": patch_conv, "xla_patch_grad": conv_patch_grad,
-          "winograd": conv_patch_grad if k > 3 else patch_conv}[self.impl]
+      # Kernels over 3x3 (the ResNet stem) as conv_patch_grad: their patch matrix would be k^2 C / stride^2
+      # times the input (37x the image for the 7x7/2 stem, 3.7 GB at a paper eval batch).
+      fn = conv_patch_grad if k > 3 else patch_conv
+    else:
+      fn = {"xla": _xla_conv, "patches": patch_conv, "xla_patch_grad": conv_patch_grad}[self.impl]
     return fn(x, kernel, self.stride, (k - 1) // 2)
 
 
@@ -277,8 +283,8 @@ class ResNet18(nn.Module):
   every block's bn1/bn2 is a conditional norm (FlexLoc-light); the stem BN and the downsample BNs stay
   BatchNorm. `sample_weight` (B,) keeps masked rows out of the BatchNorm statistics. `conv` is the
   convolutions' `Conv2d` impl; the default runs the 3x3 stride-1 ones by Winograd (`winograd_conv`), the
-  other 3x3 and 1x1 ones as one matmul each (`patch_conv`) and the stem as `conv_patch_grad`. The stem's max pool is
-  `max_pool` (nn.max_pool's values, a cheaper gradient).
+  other 3x3 and 1x1 ones as one matmul each (`patch_conv`) and the stem as `conv_patch_grad`. The stem's max
+  pool is `max_pool` (nn.max_pool's values, a cheaper gradient).
   """
   width: int = 64
   stage_sizes: Sequence[int] = (2, 2, 2, 2)
