@@ -682,14 +682,20 @@ def bench_peer(reps: int = 5) -> dict:
 
 
 def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pipeline_check: bool = True,
-        profile_parts: bool = True, variants=tuple(VARIANTS)) -> dict:
+        profile_parts: bool = True, variants=tuple(VARIANTS), on_partial=None) -> dict:
+  """Runs the benchmark; `on_partial(out)`, if given, is called with the results so far after each section
+
+  (the matmul peak, each size, the pipeline, the peer), so a run that dies late keeps what it measured.
+  """
   steps = {**STEPS, **(steps or {})}
+  partial = on_partial or (lambda _: None)
   t_start = time.perf_counter()
   out = {"machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                      "jax": jax.__version__, "backend": jax.default_backend(), "devices": jax.device_count(),
                      "xla_flags": os.environ.get("XLA_FLAGS", "")}}
   log("matmul peak")
   out["matmul_peak_flops"] = peak = matmul_peak()
+  partial(out)
   for size in sizes:
     res = bench_train(size, peak, steps[size], tuple(variants))
     condconv = res.pop("_variants")["condconv"]
@@ -718,11 +724,13 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
         log(f"{size}: BatchNorm variance, one pass against two")
         res["batchnorm_variance"] = batchnorm_variance(size)
     out[size] = res
+    partial(out)
     del condconv  # free this size's compiled steps and states before the next size
   if pipeline_check and "cpu" in sizes:
     log("input pipeline")
     consumes = out["cpu"]["train"]["condconv"]["samples_per_s"] / BATCH["cpu"]
     out["pipeline"] = bench_pipeline(consumes)
+    partial(out)
   if peer:
     log("peer: ResNet-18 against torch")
     out["peer"] = bench_peer()

@@ -22,7 +22,11 @@ def test_matmul_peak_is_a_rate():
 @pytest.mark.slow
 def test_bench_runs_at_tiny_size():
   # Two sizes in one run, as --size=all does (the tiny size twice: the second pass is the second size's loop).
-  out = bench.run(("tiny", "tiny"), peer=False, pipeline_check=False, variants=("early", "condconv"))
+  seen = []
+  out = bench.run(("tiny", "tiny"), peer=False, pipeline_check=False, variants=("early", "condconv"),
+                  on_partial=lambda o: seen.append(sorted(o)))
+  # The partial results after the peak and after each size, so a run that dies late keeps what it measured.
+  assert seen == [["machine", "matmul_peak_flops"]] + [["machine", "matmul_peak_flops", "tiny"]] * 2
   t = out["tiny"]
   assert t["compiles_per_100_steps"] == 1  # varied masks and dropout draws never recompile
   for v in ("early", "condconv"):
