@@ -4,13 +4,16 @@ Everything is measured in one run on this machine, and every ratio is measured s
 
   matmul_peak_flops          dense f32 matmul under XLA (2048^3, best of 10): the peak MFU is taken against
   S.train.V.samples_per_s    train step of variant V at size S with the default per-batch modality dropout
-                             (median over steps with varied dropout draws; dropped modalities are skipped)
+                             (batch / the mean step time over varied dropout draws: dropped modalities are
+                             skipped, so step times are bimodal and only the mean is a throughput;
+                             median_step_s is the median)
   S.train.V.full_step_s      the same compiled step on draws that keep all four modalities
   S.train.V.mfu              XLA cost-analysis FLOPs of the compiled step (summed over the mesh's devices:
                              `_flops`) / full_step_s / matmul_peak_flops
                              (cost analysis counts a skipped branch as if it ran, so the full step is the one
                              whose FLOPs it reports)
-  S.overhead.*_over_early    median step-time ratios, the variants stepped in turn on the same dropout draws
+  S.overhead.*_over_early    step-time ratios (of the means), the variants stepped in turn on the same dropout
+                             draws; *_full on draws that keep every modality (medians)
   S.infer.batch1_ms          eval forward latency of one frame (condconv); batch64_samples_per_s its throughput;
                              measured in a fresh process that compiles only the eval step (an inference
                              process); S.infer_in_bench_process is the same in this process, after training
@@ -68,7 +71,7 @@ from flexloc_jax.nn.backbones import (WINOGRAD_TILES, conv_patch_grad, max_pool,
 
 VARIANTS = {"early": "none", "condconv": "condconv", "cln": "cln", "late": "late"}
 BATCH = {"tiny": 4, "cpu": 32, "paper": 4}  # train batch per size (paper: a small batch on a CPU)
-STEPS = {"tiny": 2, "cpu": 20, "paper": 4}  # timed steps per variant (interleaved)
+STEPS = {"tiny": 2, "cpu": 20, "paper": 8}  # timed steps per variant (interleaved)
 COMPILE_CHECK_STEPS = {"tiny": 5, "cpu": 100, "paper": 10}  # steps over which compilations are counted
 
 
@@ -203,13 +206,13 @@ def bench_train(size: str, peak: float, steps: int, names=tuple(VARIANTS)) -> di
       full_times[n].append(v.step(k))
   out = {"batch_size": b, "devices": jax.device_count(), "train": {}, "overhead": {}}
   for n, v in variants.items():
-    med, fmed = float(np.median(times[n])), float(np.median(full_times[n]))
-    out["train"][n] = {"samples_per_s": b / med, "median_step_s": med, "full_step_s": fmed,
+    mean, med, fmed = float(np.mean(times[n])), float(np.median(times[n])), float(np.median(full_times[n]))
+    out["train"][n] = {"samples_per_s": b / mean, "mean_step_s": mean, "median_step_s": med, "full_step_s": fmed,
                        "flops_per_step": v.flops, "achieved_flops_per_s": v.flops / fmed,
                        "mfu": v.flops / fmed / peak, "compile_s": v.compile_s}
   for n in [v for v in ("condconv", "cln") if v in variants and "early" in variants]:
     ratios = np.array(times[n]) / np.array(times["early"])
-    out["overhead"][f"{n}_over_early"] = float(np.median(times[n]) / np.median(times["early"]))
+    out["overhead"][f"{n}_over_early"] = float(np.mean(times[n]) / np.mean(times["early"]))
     out["overhead"][f"{n}_over_early_full"] = float(np.median(full_times[n]) / np.median(full_times["early"]))
     out["overhead"][f"{n}_over_early_per_step_median"] = float(np.median(ratios))
   out["compile_s"] = variants["condconv"].compile_s
