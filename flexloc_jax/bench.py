@@ -42,6 +42,9 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              conv_patch_grad and by Winograd tiles 2 and 4, batches 4 and 12: the fastest
                              tile against winograd_tile's pick
   peer.max_pool              the stem's max pool fwd + bwd, flax's (select_and_scatter) against ours
+  alternatives               tried on the paper ResNet-18 fwd + bwd and not adopted: bf16 against f32 (and
+                             the matmul rate in each), jax.checkpoint (time and XLA temp memory), NCHW
+                             against NHWC for XLA's convolution (`alternatives`' docstring)
   S.resnet_conv              (ResNet sizes) condconv step time with model.resnet_conv=xla_patch_grad (dropped
                              conv encoders run) against the default (winograd, skipped), stepped in turn
 
@@ -553,17 +556,23 @@ def resnet18_conv_ops(mesh, reps: int = 5, convs=RESNET18_CONVS) -> dict:
   return out
 
 
+def _median_s_in_turn(runs: dict, reps: int) -> dict:
+  """Each `f(*args)` of `runs` {name: (f, args)} called once (compile), then `reps` times in turn; the median
+  seconds of each."""
+  for f, a in runs.values():
+    _block(f(*a))
+  times = {k: [] for k in runs}
+  for _ in range(reps):
+    for k, (f, a) in runs.items():
+      t0 = time.perf_counter()
+      _block(f(*a))
+      times[k].append(time.perf_counter() - t0)
+  return {k: float(np.median(v)) for k, v in times.items()}
+
+
 def _median_ms_in_turn(fns: dict, args: tuple, reps: int) -> dict:
   """Each of `fns` called on `args` once (compile), then `reps` times in turn; the median ms of each."""
-  for f in fns.values():
-    _block(f(*args))
-  times = {k: [] for k in fns}
-  for _ in range(reps):
-    for k, f in fns.items():
-      t0 = time.perf_counter()
-      _block(f(*args))
-      times[k].append(time.perf_counter() - t0)
-  return {k: float(np.median(v)) * 1e3 for k, v in times.items()}
+  return {k: 1e3 * v for k, v in _median_s_in_turn({k: (f, args) for k, f in fns.items()}, reps).items()}
 
 
 def winograd_layers(mesh, batches=(4, 12), reps: int = 5, convs=RESNET18_CONVS) -> dict:
@@ -623,6 +632,75 @@ def resnet_conv(size: str, steps: int = 8) -> dict:
   med = {k: float(np.median(t[2:])) for k, t in times.items()}
   return {"steps": steps, "patch_grad_s": med["xla_patch_grad"], "winograd_s": med["winograd"],
           "patch_grad_over_winograd": med["xla_patch_grad"] / med["winograd"]}
+
+
+def _matmul_rate(dtype, n: int = 2048, reps: int = 10) -> float:
+  a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32).astype(dtype)
+  f = jax.jit(lambda x, y: x @ y)
+  return 2.0 * n ** 3 / (_time(f, a, a, reps=reps))
+
+
+def alternatives(reps: int = 3, shape=(4, 270, 480, 3), width: int = 64) -> dict:
+  """What was tried on the dominant backbone and not adopted, measured: the paper-size ResNet-18 fwd + bwd
+  (train-mode BatchNorm, loss = sum of squared features, the batch sharded over the default mesh), median s
+  of `reps` calls in turn.
+
+  `bf16`: parameters and images in bfloat16 against float32 (and the dense matmul's rate in each; this CPU
+  has no bf16 arithmetic, so XLA converts), with the features' relative error against float32.
+  `remat`: the forward under `jax.checkpoint`, recomputed in the backward (nothing saved, or only the matmul
+  outputs: `dots_saveable`), with XLA's temp buffer size of each compiled program (what remat trades for).
+  `layout`: XLA's own convolution fwd + bwd of ResNet-18's layer1 3x3 conv on NHWC (ours) against NCHW
+  (torch's) operands."""
+  from flexloc_jax.nn.backbones import ResNet18
+  mesh = jax.make_mesh((len(jax.devices()),), ("data",), axis_types=(AxisType.Auto,))  # as bench_peer's
+  batch_sh, rep = sharding.batch_sharding(mesh), sharding.replicated(mesh)
+  module = ResNet18(width)
+  x = np.random.default_rng(0).random(shape, np.float32)
+  variables = jax.jit(lambda k: module.init(k, jnp.asarray(x[:1]), train=False))(jax.random.key(0))
+
+  def features(p, x):
+    y, _ = module.apply({**variables, "params": p}, x, train=True, mutable=["batch_stats"])
+    return y
+
+  def grad_of(fwd):
+    return jax.jit(jax.grad(lambda p, x: jnp.sum(fwd(p, x).astype(jnp.float32) ** 2)))
+
+  p32, x32 = jax.device_put(variables["params"], rep), jax.device_put(x, batch_sh)
+  p16 = jax.tree.map(lambda a: a.astype(jnp.bfloat16), p32)
+  x16 = x32.astype(jnp.bfloat16)
+  runs = {"f32": (grad_of(features), (p32, x32)), "bf16": (grad_of(features), (p16, x16))}
+  policies = {"remat_nothing": jax.checkpoint_policies.nothing_saveable,
+              "remat_dots": jax.checkpoint_policies.dots_saveable}
+  runs.update({k: (grad_of(jax.checkpoint(features, policy=pol)), (p32, x32)) for k, pol in policies.items()})
+  temp_mb = {}
+  for k, (f, a) in runs.items():
+    mem = f.lower(*a).compile().memory_analysis()
+    temp_mb[k] = getattr(mem, "temp_size_in_bytes", 0) / 2 ** 20 if mem is not None else None
+  med = _median_s_in_turn(runs, reps)
+  y32 = np.asarray(jax.jit(features)(p32, x32), np.float64)
+  y16 = np.asarray(jax.jit(features)(p16, x16).astype(jnp.float32), np.float64)
+  out = {"bf16": {"matmul_f32_flops": _matmul_rate(jnp.float32), "matmul_bf16_flops": _matmul_rate(jnp.bfloat16),
+                  "resnet18_f32_s": med["f32"], "resnet18_bf16_s": med["bf16"], "bf16_over_f32": med["bf16"] / med["f32"],
+                  "features_rel_err": float(np.linalg.norm(y16 - y32) / np.linalg.norm(y32))},
+         "remat": {"plain_s": med["f32"], "plain_temp_mb": temp_mb["f32"],
+                   **{f"{k}_s": med[k] for k in policies}, **{f"{k}_temp_mb": temp_mb[k] for k in policies},
+                   **{f"{k}_over_plain": med[k] / med["f32"] for k in policies}}}
+  # Layout: layer1's 3x3 conv (the first RESNET18_CONVS entry with a 3x3 stride-1 kernel), XLA's convolution.
+  name, h, w, c, o, k, s = next(cv for cv in RESNET18_CONVS if cv[5:] == (3, 1))
+  rng = np.random.default_rng(0)
+  xn = rng.standard_normal((shape[0], h, w, c), np.float32)
+  kern = jax.device_put(rng.standard_normal((3, 3, c, o), np.float32) * 0.05, rep)
+  dims = {"nhwc": ("NHWC", "HWIO", "NHWC"), "nchw": ("NCHW", "HWIO", "NCHW")}
+  xs = {"nhwc": jax.device_put(xn, batch_sh), "nchw": jax.device_put(xn.transpose(0, 3, 1, 2), batch_sh)}
+  convs = {}
+  for lay, dn in dims.items():
+    conv = lambda x, kern, dn=dn: jax.lax.conv_general_dilated(x, kern, (1, 1), ((1, 1), (1, 1)), dimension_numbers=dn)
+    convs[lay] = (jax.jit(jax.grad(lambda x, kern, conv=conv: jnp.sum(conv(x, kern) ** 2), argnums=(0, 1))),
+                  (xs[lay], kern))
+  sec = _median_s_in_turn(convs, max(reps, 5))
+  out["layout"] = {"conv": name, "nhwc_ms": 1e3 * sec["nhwc"], "nchw_ms": 1e3 * sec["nchw"],
+                   "nchw_over_nhwc": sec["nchw"] / sec["nhwc"]}
+  return out
 
 
 def bench_peer(reps: int = 5) -> dict:
@@ -685,7 +763,8 @@ def bench_peer(reps: int = 5) -> dict:
 
 
 def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pipeline_check: bool = True,
-        profile_parts: bool = True, variants=tuple(VARIANTS), on_partial=None) -> dict:
+        profile_parts: bool = True, variants=tuple(VARIANTS), on_partial=None,
+        tried: bool = True) -> dict:
   """Runs the benchmark; `on_partial(out)`, if given, is called with the results so far after each section
 
   (the matmul peak, each size, the pipeline, the peer), so a run that dies late keeps what it measured.
@@ -737,6 +816,10 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
   if peer:
     log("peer: ResNet-18 against torch")
     out["peer"] = bench_peer()
+    partial(out)
+  if tried:
+    log("alternatives: bf16, jax.checkpoint, NCHW on the paper ResNet-18")
+    out["alternatives"] = alternatives()
   out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
   out["wall_s"] = time.perf_counter() - t_start
   return out

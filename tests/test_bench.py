@@ -24,7 +24,7 @@ def test_bench_runs_at_tiny_size():
   # Two sizes in one run, as --size=all does (the tiny size twice: the second pass is the second size's loop).
   seen = []
   out = bench.run(("tiny", "tiny"), peer=False, pipeline_check=False, variants=("early", "condconv"),
-                  on_partial=lambda o: seen.append(sorted(o)))
+                  on_partial=lambda o: seen.append(sorted(o)), tried=False)
   # The partial results after the peak and after each size, so a run that dies late keeps what it measured.
   assert seen == [["machine", "matmul_peak_flops"]] + [["machine", "matmul_peak_flops", "tiny"]] * 2
   t = out["tiny"]
@@ -161,3 +161,14 @@ print(bench._flops(compiled), bench._flops(compiled, mesh.size))
   assert res.returncode == 0, res.stderr[-2000:]
   one_device, total = (float(x) for x in res.stdout.split())
   assert total == 2 * 256 * 128 * 64 and one_device == total / 2
+
+
+@pytest.mark.slow  # ~100 s: four ResNet-18 gradient programs and two paper-size layer1 convolutions
+def test_alternatives_times_bf16_remat_and_layouts():
+  out = bench.alternatives(reps=1, shape=(2, 32, 48, 3), width=8)
+  b = out["bf16"]
+  assert b["resnet18_f32_s"] > 0 and b["resnet18_bf16_s"] > 0 and b["matmul_bf16_flops"] > 0
+  assert 0 < b["features_rel_err"] < 10  # a measurement (train-mode BatchNorm in bf16 is far off), not NaN
+  r = out["remat"]
+  assert {"remat_nothing_s", "remat_dots_s", "remat_nothing_over_plain", "plain_temp_mb"} <= set(r)
+  assert out["layout"]["nhwc_ms"] > 0 and out["layout"]["nchw_ms"] > 0

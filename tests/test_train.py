@@ -38,10 +38,13 @@ def _fixed_loss(cfg, variables, root):
   model = models.build_model(cfg)
   split = train.open_splits(cfg, root, ("train",))["train"]
   batch = train.to_device(split.get(np.arange(32)))
-  outputs = model.apply(variables, {k: batch[k] for k in model.spec.modalities}, batch["pose7"],
-                        batch["modality_mask"], train=False)
-  loss, _ = models.training_loss(model.spec, outputs, batch, batch["modality_mask"], batch["valid"], 0.05)
-  return float(loss)
+
+  def loss(variables, batch):  # jitted: an eager apply compiles each of the tiny ResNets' hundreds of ops
+    outputs = model.apply(variables, {k: batch[k] for k in model.spec.modalities}, batch["pose7"],
+                          batch["modality_mask"], train=False)
+    return models.training_loss(model.spec, outputs, batch, batch["modality_mask"], batch["valid"], 0.05)[0]
+
+  return float(jax.jit(loss)(variables, batch))
 
 
 def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
