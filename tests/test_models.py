@@ -213,7 +213,8 @@ def test_summary_binary_prints_json():
 
 
 @pytest.mark.parametrize("cond,image_backbone", [
-    pytest.param("condconv", "resnet18", marks=pytest.mark.slow), ("cln", "vit"), ("cln", "cnn"),
+    pytest.param("condconv", "resnet18", marks=pytest.mark.slow), pytest.param("cln", "vit", marks=pytest.mark.slow),
+    ("cln", "cnn"),
     pytest.param("late", "vit", marks=pytest.mark.slow)])
 def test_skipping_dropped_modalities_changes_nothing(cond, image_backbone):
   """lax.cond-skipped encoders (model.skip_dropped) give the same loss, gradients and BatchNorm updates as

@@ -146,6 +146,7 @@ def _check_report_matches_runs(out, names):
   return doc, text
 
 
+@pytest.mark.slow  # ~250 s cold on 2 cores (two tiny ResNet runs in subprocesses); the whole-plan test covers it too
 def test_reproduce_end_to_end_skip_and_report_only(tmp_path):
   out, data = str(tmp_path / "out"), str(tmp_path / "data")
   first = _reproduce(out, data, "--variants=early,condconv", "--jobs=2")
