@@ -634,6 +634,11 @@ def resnet_conv(size: str, steps: int = 8) -> dict:
           "patch_grad_over_winograd": med["xla_patch_grad"] / med["winograd"]}
 
 
+def _auto_mesh():
+  """A `data` mesh over every device with an Auto axis, as `sharding.make_mesh` builds by default."""
+  return jax.make_mesh((len(jax.devices()),), ("data",), axis_types=(AxisType.Auto,))
+
+
 def _matmul_rate(dtype, n: int = 2048, reps: int = 10) -> float:
   a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32).astype(dtype)
   f = jax.jit(lambda x, y: x @ y)
@@ -652,7 +657,7 @@ def alternatives(reps: int = 3, shape=(4, 270, 480, 3), width: int = 64) -> dict
   `layout`: XLA's own convolution fwd + bwd of ResNet-18's layer1 3x3 conv on NHWC (ours) against NCHW
   (torch's) operands."""
   from flexloc_jax.nn.backbones import ResNet18
-  mesh = jax.make_mesh((len(jax.devices()),), ("data",), axis_types=(AxisType.Auto,))  # as bench_peer's
+  mesh = _auto_mesh()
   batch_sh, rep = sharding.batch_sharding(mesh), sharding.replicated(mesh)
   module = ResNet18(width)
   x = np.random.default_rng(0).random(shape, np.float32)
@@ -672,11 +677,12 @@ def alternatives(reps: int = 3, shape=(4, 270, 480, 3), width: int = 64) -> dict
   policies = {"remat_nothing": jax.checkpoint_policies.nothing_saveable,
               "remat_dots": jax.checkpoint_policies.dots_saveable}
   runs.update({k: (grad_of(jax.checkpoint(features, policy=pol)), (p32, x32)) for k, pol in policies.items()})
+  compiled = {k: (f.lower(*a).compile(), a) for k, (f, a) in runs.items()}  # timed as compiled: one compile each
   temp_mb = {}
-  for k, (f, a) in runs.items():
-    mem = f.lower(*a).compile().memory_analysis()
+  for k, (c, _) in compiled.items():
+    mem = c.memory_analysis()
     temp_mb[k] = getattr(mem, "temp_size_in_bytes", 0) / 2 ** 20 if mem is not None else None
-  med = _median_s_in_turn(runs, reps)
+  med = _median_s_in_turn(compiled, reps)
   y32 = np.asarray(jax.jit(features)(p32, x32), np.float64)
   y16 = np.asarray(jax.jit(features)(p16, x16).astype(jnp.float32), np.float64)
   out = {"bf16": {"matmul_f32_flops": _matmul_rate(jnp.float32), "matmul_bf16_flops": _matmul_rate(jnp.bfloat16),
@@ -725,7 +731,7 @@ def bench_peer(reps: int = 5) -> dict:
       y, _ = module.apply({**variables, "params": p}, x, train=True, mutable=["batch_stats"])
       return jnp.sum(y ** 2)
     return jax.jit(jax.grad(loss))
-  mesh = jax.make_mesh((len(jax.devices()),), ("data",), axis_types=(AxisType.Auto,))  # as sharding.make_mesh
+  mesh = _auto_mesh()
   ours = grad_fn(ResNet18(64))
   sharded = (jax.device_put(variables["params"], sharding.replicated(mesh)),
              jax.device_put(x, sharding.batch_sharding(mesh)))
@@ -766,9 +772,8 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
         profile_parts: bool = True, variants=tuple(VARIANTS), on_partial=None,
         tried: bool = True) -> dict:
   """Runs the benchmark; `on_partial(out)`, if given, is called with the results so far after each section
-
   (the matmul peak, each size, the pipeline, the peer), so a run that dies late keeps what it measured.
-  """
+  `tried` adds `alternatives`."""
   steps = {**STEPS, **(steps or {})}
   partial = on_partial or (lambda _: None)
   t_start = time.perf_counter()
