@@ -1,4 +1,4 @@
-"""FlexLoc config: conditioning 'late'.
+"""Late-fusion baseline config (model.name "late").
 
 Run: bin/train --config=configs/late.py[:tiny|cpu|paper] --workdir=runs/late
 """

@@ -17,7 +17,7 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 
 # As bin/* do: keep XLA's per-step scratch memory mapped (before jax starts its threads; flexloc_jax/malloc.py).
-from flexloc_jax import malloc  # noqa: E402
+from flexloc_jax.runtime import malloc  # noqa: E402
 
 malloc.tune()
 

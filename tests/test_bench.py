@@ -4,7 +4,8 @@ import jax
 import numpy as np
 import pytest
 
-from flexloc_jax import bench, train
+from flexloc_jax.lab import bench
+from flexloc_jax.train import trainer as train
 
 
 def test_full_keep_keys_keep_every_modality():
@@ -148,7 +149,7 @@ def test_flops_of_a_sharded_program_count_every_device():
   code = """
 import jax, jax.numpy as jnp
 from jax.sharding import NamedSharding, PartitionSpec as P
-from flexloc_jax import bench
+from flexloc_jax.lab import bench
 mesh = jax.make_mesh((2,), ('data',))
 a = jax.device_put(jnp.ones((256, 128)), NamedSharding(mesh, P('data')))
 b = jax.device_put(jnp.ones((128, 64)), NamedSharding(mesh, P()))

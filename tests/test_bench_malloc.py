@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from flexloc_jax import malloc
+from flexloc_jax.runtime import malloc
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, "bin", "bench_malloc")

@@ -87,21 +87,3 @@ def test_pose_networks_are_per_sample(make):
   out = out[0] if make == "hyper" else out
   assert not np.allclose(out[0], out[1])          # different poses -> different kernels/scalars
   np.testing.assert_array_equal(out[0], out[2])   # identical poses -> identical
-
-
-def test_zero_init_pose_expand_starts_every_norm_plain_and_still_learns():
-  """model.pose_expand_zero_init: (dgamma, dbeta) = (0, 0) for every pose at init, so a conditional norm is
-  the plain norm; the output layer's gradient is not zero, so the pose pathway trains from there."""
-  net = cond.PoseExpand(5, zero_init=True)
-  pose = jnp.asarray(np.random.default_rng(0).normal(size=(4, 7)), jnp.float32)
-  params = net.init(jax.random.key(0), pose)
-  np.testing.assert_array_equal(net.apply(params, pose), np.zeros((4, 5, 2)))
-  x = jnp.asarray(np.random.default_rng(1).normal(size=(4, 3, 6)), jnp.float32)
-  y = cond.cond_norm(x, net.apply(params, pose)[:, 0], num_axes=1)
-  mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
-  np.testing.assert_allclose(y, (x - mu) / np.sqrt(var + 1e-5), rtol=1e-5, atol=1e-5)
-  g = jax.grad(lambda p: jnp.sum(cond.cond_norm(x, net.apply(p, pose)[:, 0], 1) * x))(params)
-  assert float(jnp.abs(g["params"]["fc_out"]["kernel"]).sum()) > 0
-  assert float(jnp.abs(g["params"]["fc_0"]["kernel"]).sum()) == 0  # behind a zero layer: no gradient yet
-  default = cond.PoseExpand(5).init(jax.random.key(0), pose)
-  assert float(jnp.abs(default["params"]["fc_out"]["kernel"]).sum()) > 0  # the reference's init by default

@@ -13,7 +13,7 @@ import pytest
 from scipy.stats import chi2
 
 from flexloc_jax import config as config_lib
-from flexloc_jax import evaluate
+from flexloc_jax.eval import evaluate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUTPUTS = ("report.md", "report.json", "cdf.png", "cdf.csv", "predictions.csv", "summary.json", "trajectory.png")
@@ -105,7 +105,7 @@ def _bin(name, *args, timeout=300):
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
   """(base dir, a tiny simulated dataset under it)."""
-  from flexloc_jax.data import simulate
+  from flexloc_jax.sim import simulate
   base = tmp_path_factory.mktemp("evaluate")
   data = str(base / "data")
   simulate.simulate_dataset(data, preset="tiny", seed=0, progress=False)
@@ -115,7 +115,7 @@ def tiny_data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(tiny_data):
   """Two trained workdirs (condconv, 2 seeds: 3 steps each, no pretraining) on the tiny dataset."""
-  from flexloc_jax import train
+  from flexloc_jax.train import trainer as train
   base, data = tiny_data
   workdirs = []
   for seed in (0, 1):
@@ -224,7 +224,8 @@ def test_bin_evaluate_errors(trained, tmp_path):
 def _untrained_late_workdir(workdir, data):
   """A late-fusion workdir holding its init variables as the best checkpoint (no training: fast)."""
   import jax
-  from flexloc_jax import checkpointing, models
+  from flexloc_jax import models
+  from flexloc_jax.runtime import checkpointing
   cfg = config_lib.get_config("late", "tiny")
   cfg.data.root = data
   model = models.build_model(cfg)
@@ -243,7 +244,9 @@ def test_a_model_without_batch_stats_restores_from_its_train_state(tmp_path):
   with an empty batch_stats, and bin/evaluate's restore template must have the same structure (it once lacked
   the key, and every cpu CLN run failed to evaluate)."""
   import jax
-  from flexloc_jax import checkpointing, models, train
+  from flexloc_jax import models
+  from flexloc_jax.runtime import checkpointing
+  from flexloc_jax.train import trainer as train
   cfg = config_lib.get_config("cln", "tiny")
   cfg.model.image_backbone, cfg.model.cnn_norm = "cnn", "layer"
   model = models.build_model(cfg)
@@ -265,7 +268,7 @@ def test_a_model_without_batch_stats_restores_from_its_train_state(tmp_path):
 
 def test_late_fusion_evaluates_with_its_kalman_filter(trained):
   """The late-fusion baseline goes through the same evaluation; its headline is the Kalman filter."""
-  from flexloc_jax import train
+  from flexloc_jax.train import trainer as train
   base, data, _ = trained
   workdir = str(base / "late-init")
   cfg, model, variables = _untrained_late_workdir(workdir, data)
@@ -289,7 +292,7 @@ def test_late_fusion_evaluates_with_its_kalman_filter(trained):
 @pytest.mark.slow
 def test_late_fusion_trains_and_evaluates(tiny_data):
   """configs/late.py through bin/train's function (with pretraining) and the same evaluation."""
-  from flexloc_jax import train
+  from flexloc_jax.train import trainer as train
   base, data = tiny_data
   cfg = config_lib.get_config("late", "tiny")
   cfg.data.root = data
@@ -316,7 +319,8 @@ def test_rolled_poses_change_only_what_the_pose_conditions(tiny_data):
   """--pose=rolled gives node i the pose of node i+1 (numpy roll over the node axis) and nothing else; the
   unconditioned model's outputs are bit-identical under it, a pose-conditioned model's are not."""
   import jax
-  from flexloc_jax import models, train
+  from flexloc_jax import models
+  from flexloc_jax.train import trainer as train
   _, data = tiny_data
   cfg = config_lib.get_config("condconv", "tiny")
   cfg.data.root = data

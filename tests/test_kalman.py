@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.linalg import block_diag
 
-from flexloc_jax import kalman
+from flexloc_jax.eval import kalman
 
 
 def numpy_kalman(obs_mean, obs_cov, obs_mask, dt, std_acc, p0_pos, p0_vel):

@@ -7,7 +7,8 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import multivariate_normal
 
 from flexloc_jax import config as config_lib
-from flexloc_jax import late, models
+from flexloc_jax import models
+from flexloc_jax.models import late
 
 
 def _poses(rng, shape):

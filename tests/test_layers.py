@@ -92,14 +92,13 @@ def test_dropout_rejects_a_bad_rate_and_a_non_threefry_key():
     dropout_keep(jax.random.key(0), 0.1, (1 << 16, 1 << 18))  # 2^32 hashes: the counter would wrap
 
 
-@pytest.mark.parametrize("fast", [True, False])
-def test_batchnorm_train_statistics_match_numpy(fast):
+def test_batchnorm_train_statistics_match_numpy():
   """Training-mode output and running-statistic update against numpy (float64, two-pass), with masked rows
-  left out of the statistics, for both variance formulas; activations with |mean| ~ 3 std."""
+  left out of the statistics (the layer's one-pass variance); activations with |mean| ~ 3 std."""
   rng = np.random.default_rng(0)
   x = (3.0 + rng.normal(size=(6, 5, 7, 4))).astype(np.float32)
   w = np.array([1, 1, 0, 1, 0, 1], np.float32)
-  layer = BatchNorm(fast_variance=fast)
+  layer = BatchNorm()
   variables = layer.init(jax.random.key(0), jnp.asarray(x), train=False)
   y, upd = layer.apply(variables, jnp.asarray(x), train=True, sample_weight=jnp.asarray(w), mutable=["batch_stats"])
   rows = x[w > 0].astype(np.float64)

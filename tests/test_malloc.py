@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from flexloc_jax import malloc
+from flexloc_jax.runtime import malloc
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -13,7 +13,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # prints the minor page faults of the last 7 rounds.
 _PROBE = r"""
 import ctypes, resource, sys, threading
-from flexloc_jax import malloc
+from flexloc_jax.runtime import malloc
 tuned = malloc.tune()
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype = ctypes.c_void_p

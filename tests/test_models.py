@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from flexloc_jax import config as config_lib
-from flexloc_jax import models, summary
+from flexloc_jax import models
+from flexloc_jax.models import summary
 from flexloc_jax.nn import heads
 
 VARIANTS = ("none", "condconv", "cln", "condconv+cln", "pose_token", "cross_attention")

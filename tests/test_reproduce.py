@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from flexloc_jax import config as config_lib
-from flexloc_jax import reproduce, train
+from flexloc_jax.lab import reproduce
+from flexloc_jax.train import trainer as train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

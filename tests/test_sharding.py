@@ -21,9 +21,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flexloc_jax import checkpointing
+from flexloc_jax.runtime import checkpointing
 from flexloc_jax import config as config_lib
-from flexloc_jax import models, sharding, train
+from flexloc_jax import models
+from flexloc_jax.runtime import sharding
+from flexloc_jax.train import trainer as train
 from flexloc_jax.data import pipeline
 
 pytestmark = pytest.mark.distributed
@@ -36,7 +38,7 @@ CHILD_TIMEOUT_S = 900  # Per child (or pair); the tiny model compiles in ~15 s, 
 @pytest.fixture(scope="module")
 def tiny_root(tmp_path_factory):
   """A simulated tiny dataset with its caches built (children only read them)."""
-  from flexloc_jax.data import simulate
+  from flexloc_jax.sim import simulate
   root = str(tmp_path_factory.mktemp("sim") / "tiny")
   simulate.simulate_dataset(root, preset="tiny", seed=3, progress=False)
   train.open_splits(_config(root), root)

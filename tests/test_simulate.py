@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from flexloc_jax.data import gdtm
-from flexloc_jax.data import sim_scene
-from flexloc_jax.data import sim_sensors
-from flexloc_jax.data import simulate
+from flexloc_jax.sim import scene as sim_scene
+from flexloc_jax.sim import sensors as sim_sensors
+from flexloc_jax.sim import simulate
 
 TINY = simulate.get_preset("tiny")
 
@@ -401,7 +401,7 @@ def test_refuses_to_overwrite_and_leaves_nothing_on_failure(tiny_dataset, tmp_pa
 
 
 def test_show_frames_writes_a_png(tiny_dataset, tmp_path):
-  from flexloc_jax.data import sim_show
+  from flexloc_jax.sim import show as sim_show
   out, _ = tiny_dataset
   png = sim_show.show_frames(out, view="val01", frame=5, out_png=tmp_path / "f.png")
   with open(png, "rb") as f:

@@ -21,9 +21,9 @@ tnn = torch.nn
 
 from flexloc_jax import config as config_lib  # noqa: E402
 from flexloc_jax import models  # noqa: E402
-from flexloc_jax import torch_weights  # noqa: E402
+from flexloc_jax.models import weights as torch_weights  # noqa: E402
 from flexloc_jax.nn.backbones import ResNet18  # noqa: E402
-from flexloc_jax.torch_resnet import TorchResNet18  # noqa: E402
+from flexloc_jax.lab.torch_resnet import TorchResNet18  # noqa: E402
 
 INPUT_NCHW = (2, 3, 64, 96)
 RTOL = 1e-4  # max |ours - torch| / max |torch|

@@ -37,7 +37,7 @@ import h5py
 import numpy as np
 
 from flexloc_jax import pose as pose_lib
-from flexloc_jax.fileio import fsync_dir
+from flexloc_jax.runtime.fileio import fsync_dir
 from flexloc_jax.data import MODALITIES
 
 # Modality -> (file stem, dataset name) actually consumed by FlexLoc (FL cacher `valid_mods`).

@@ -35,7 +35,7 @@ import numpy as np
 
 from flexloc_jax import pose as pose_lib
 from flexloc_jax.data import gdtm
-from flexloc_jax.fileio import fsync_dir
+from flexloc_jax.runtime.fileio import fsync_dir
 
 # Bump whenever the cached arrays would change for the same inputs and config.
 PIPELINE_VERSION = 2  # 2: non-finite radar/audio samples are masked (gdtm.Frame.nonfinite), not cached.

@@ -82,13 +82,12 @@ class PoseExpand(nn.Module):
   """
   num_layers: int
   hidden: int = 16
-  zero_init: bool = False  # fc_out starts at zero: every (dgamma, dbeta) pair starts at (0, 0), plain norms
 
   @nn.compact
   def __call__(self, pose: jax.Array) -> jax.Array:
     h = gelu(Linear(self.hidden, name="fc_0")(pose))
     h = gelu(Linear(self.hidden, name="fc_1")(h))
-    out = Linear(2 * self.num_layers, zero_init=self.zero_init, name="fc_out")(h)
+    out = Linear(2 * self.num_layers, name="fc_out")(h)
     return out.reshape(pose.shape[:-1] + (self.num_layers, 2))  # (B, L, 2): last axis (dgamma, dbeta)
 
 

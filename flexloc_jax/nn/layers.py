@@ -34,15 +34,12 @@ class Linear(nn.Module):
   features: int
   use_bias: bool = True
   xavier: bool = False  # Reference adapters and head use Xavier-uniform weights, default biases.
-  zero_init: bool = False  # Kernel and bias start at zero (the layer outputs 0 until it has trained).
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     fan_in = x.shape[-1]
     kinit = nn.initializers.xavier_uniform() if self.xavier else torch_uniform(fan_in)
     binit = torch_uniform(fan_in)
-    if self.zero_init:
-      kinit = binit = nn.initializers.zeros
     kernel = self.param("kernel", kinit, (fan_in, self.features))
     y = jnp.dot(x, kernel)
     if self.use_bias:
@@ -133,7 +130,6 @@ class BatchNorm(nn.Module):
   """
   momentum: float = 0.1  # PyTorch convention: new = (1 - m) * old + m * batch.
   eps: float = LN_EPS
-  fast_variance: bool = True  # One-pass batch variance (below); False: mean((x - mean)^2), a second pass.
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool, sample_weight: Optional[jax.Array] = None) -> jax.Array:
@@ -152,14 +148,10 @@ class BatchNorm(nn.Module):
       count = jnp.sum(w) * per_row
       safe = jnp.maximum(count, 1.0)
       # One pass over x (E[x^2] - E[x]^2, as flax's BatchNorm by default): both sums come from one read of x
-      # and, with the batch sharded, one all-reduce instead of two in sequence (the cpu condconv step 1.05-1.08x
-      # faster in a scratch A/B, 1.005x in bin/bench `cpu.batchnorm_variance`: small). Clamped at 0 against
+      # and, with the batch sharded, one all-reduce instead of two in sequence. Clamped at 0 against
       # rounding; float32 keeps ~1e-7 * (mean/std)^2 relative error, small for conv activations.
       mean = jnp.sum(w * x, axis=axes) / safe
-      if self.fast_variance:
-        var = jnp.maximum(jnp.sum(w * jnp.square(x), axis=axes) / safe - jnp.square(mean), 0.0)
-      else:
-        var = jnp.sum(w * jnp.square(x - mean), axis=axes) / safe
+      var = jnp.maximum(jnp.sum(w * jnp.square(x), axis=axes) / safe - jnp.square(mean), 0.0)
       has_rows = count > 0
       if not self.is_initializing():
         unbiased = var * count / jnp.maximum(count - 1.0, 1.0)

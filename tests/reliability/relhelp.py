@@ -16,7 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flexloc_jax import checkpointing, models, train
+from flexloc_jax import models
+from flexloc_jax.runtime import checkpointing
+from flexloc_jax.train import trainer as train
 from flexloc_jax import config as config_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -25,7 +27,7 @@ STEPS, EVAL_EVERY = 8, 2
 
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory):
-  from flexloc_jax.data import simulate
+  from flexloc_jax.sim import simulate
   root = str(tmp_path_factory.mktemp("rel-sim") / "tiny")
   simulate.simulate_dataset(root, preset="tiny", seed=3, progress=False)
   return root

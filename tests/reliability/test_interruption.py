@@ -13,7 +13,9 @@ import pytest
 
 from relhelp import (EVAL_EVERY, STEPS, Train, assert_same_state, latest_state, make_config, run_train,
                       train_cmd)
-from flexloc_jax import checkpointing, interrupt, train
+from flexloc_jax.runtime import checkpointing
+from flexloc_jax.runtime import interrupt
+from flexloc_jax.train import trainer as train
 
 
 def _ckpt_dir(workdir):

@@ -10,7 +10,9 @@ import jax
 import numpy as np
 
 from relhelp import make_config
-from flexloc_jax import evaluate, models, train
+from flexloc_jax import models
+from flexloc_jax.eval import evaluate
+from flexloc_jax.train import trainer as train
 
 
 def test_masked_inputs_do_not_reach_the_output(tiny_root):

@@ -15,7 +15,9 @@ import optax
 import pytest
 
 from relhelp import ROOT, env, latest_state, make_config, train_cmd
-from flexloc_jax import checkpointing, models, train
+from flexloc_jax import models
+from flexloc_jax.runtime import checkpointing
+from flexloc_jax.train import trainer as train
 
 
 @pytest.mark.parametrize("hook, stop_step, needle", [

@@ -11,7 +11,9 @@ import jax
 import pytest
 
 from relhelp import ROOT, assert_same_state, env, make_config, train_cmd
-from flexloc_jax import checkpointing, models, train
+from flexloc_jax import models
+from flexloc_jax.runtime import checkpointing
+from flexloc_jax.train import trainer as train
 
 
 def _unshare_ok() -> bool:

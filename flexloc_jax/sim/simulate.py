@@ -1,6 +1,6 @@
 """Synthetic GDTM simulator: multi-view, multimodal recordings of one car on a race track, in GDTM's format.
 
-  from flexloc_jax.data import simulate
+  from flexloc_jax.sim import simulate
   summary = simulate.simulate_dataset("data/synthetic-cpu", preset="cpu", seed=0)
   views = simulate.sample_views("cpu", seed=0)     # the view plan alone (poses, splits), no rendering
   simulate.benchmark("cpu", frames=150)           # prints {"simulator.frames_per_s": ...}
@@ -61,9 +61,9 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from flexloc_jax.data import sim_motion
-from flexloc_jax.data import sim_scene
-from flexloc_jax.data import sim_sensors
+from flexloc_jax.sim import motion as sim_motion
+from flexloc_jax.sim import scene as sim_scene
+from flexloc_jax.sim import sensors as sim_sensors
 
 SPLITS = ("train", "val", "test")
 NODE_IDS = (1, 2, 3)

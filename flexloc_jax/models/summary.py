@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import jax
 
+from flexloc_jax import config as config_lib
 from flexloc_jax import models
 
 
@@ -45,7 +46,7 @@ def summarize(config) -> dict:
   trainable = models.frozen_mask(params, spec)
   flops = forward_flops(config, variables)
   return {
-      "conditioning": spec.conditioning,
+      "conditioning": config_lib.variant_name(config),  # the variant (a conditioning, or late)
       "size": config.size,
       "params": models.count_params(params),
       "trainable_params": sum(int(p.size) for p, t in zip(jax.tree.leaves(params), jax.tree.leaves(trainable))

@@ -42,7 +42,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from flexloc_jax.fileio import fsync_dir
+from flexloc_jax.runtime.fileio import fsync_dir
 
 ITEMS = ("model", "opt", "data", "meta")
 MANIFEST = "MANIFEST.json"

@@ -46,7 +46,7 @@ def red_centroid_fit(camera: np.ndarray, target: np.ndarray) -> float:
 def main(argv):
   del argv
   from flexloc_jax import config as config_lib
-  from flexloc_jax import train
+  from flexloc_jax.train import trainer as train
   cfg = config_lib.get_config("none", FLAGS.size)
   if FLAGS.data_root:
     cfg.data.root = FLAGS.data_root

@@ -1,6 +1,6 @@
 """Synthetic GDTM radar (TI IWR1443 range-Doppler) and microphone array (ReSpeaker, 4 raw mics).
 
-Part of the simulator (`flexloc_jax.data.simulate`); pure numpy. Geometry and axes are those of
+Part of the simulator (`flexloc_jax.sim.simulate`); pure numpy. Geometry and axes are those of
 `sim_scene` (world metres, y up; node-local +z forward, +y up, +x left; all sensors at the node position).
 
 Radar (`RadarModel.frame`): a (256, 16) float32 map of raw TI heatmap units (integers, about 4353 +- 705
@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from flexloc_jax.data import sim_scene
+from flexloc_jax.sim import scene as sim_scene
 
 # ------------------------------------------------------------------------------------------- radar
 RADAR_RANGE_BINS = 256

@@ -1,4 +1,4 @@
-"""Late-fusion baseline with known poses (`configs/late.py`, conditioning 'late'), after GDTM's `KFDETR`.
+"""Late-fusion baseline with known poses (`configs/late.py`, `config.model.name` 'late'), after GDTM's `KFDETR`.
 
 Every (node, modality) is one observer. Its input goes through the modality's backbone and adapter (the
 same modules as the early-fusion model, shared across nodes, so pretrained backbones and ImageNet weights
@@ -8,9 +8,9 @@ local frame (cm):
   local target      p_local = R (p - T)        R global->local (batch `node_rot`), T node position (cm)
   to global         mu_g = R^T mu + T,  S_g = R^T S R,  then reduced to the ground plane (x, z)
   per frame         product of the available observers' (x, z) Gaussians   (`global_gaussian`)
-  over time         a multi-observation constant-velocity Kalman filter  (flexloc_jax.kalman; bin/evaluate)
+  over time         a multi-observation constant-velocity Kalman filter  (flexloc_jax.eval.kalman; bin/evaluate)
 
-The networks see no pose: the pose enters only through the known transform (GDTM_FORMAT.md section 6).
+The networks see no pose: the pose enters only through the known transform (docs/ARCHITECTURE.md, "Late fusion").
 
 Target choice: 3-D, as GDTM's KFDETR does. The batch carries the car's ground-plane (x, z); its height is
 the constant `CAR_HEIGHT_CM` (the simulator's car centre, `sim_scene.CAR_CENTRE_HEIGHT` = 0.06 m; GDTM's
@@ -33,7 +33,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from flexloc_jax import models
+from flexloc_jax.models.encoders import encode_features, skip_if_absent
+from flexloc_jax.models.flexloc import check_inputs
+from flexloc_jax.models.spec import ModelSpec
 from flexloc_jax.nn.heads import Adapter, cov_logit_offset
 from flexloc_jax.nn.layers import Linear, gelu
 
@@ -72,22 +74,18 @@ class LocalGaussianHead(nn.Module):
 
 
 class LateFusion(nn.Module):
-  """Per-(node, modality) local Gaussians; same call signature as `models.FlexLoc` (pose7 unused).
+  """Per-(node, modality) local Gaussians; same call signature as `flexloc.FlexLoc` (pose7 unused).
 
-  Returns {'local_mean': (B, N, M, 3), 'local_cov': (B, N, M, 3, 3)} in each node's local frame (cm).
+  Returns {'local_mean': (B, N, M, 3), 'local_cov': (B, N, M, 3, 3)} in each node's local frame (cm); the local
+  means are bounded by `spec.late_mean_scale_cm`.
   """
-  spec: models.ModelSpec
-  mean_scale_cm: Sequence[float] = (400.0, 150.0, 400.0)
-
-  def _backbone(self, modality: str):
-    return models.make_backbone(self.spec, modality)  # the same modules and names as the early model
+  spec: ModelSpec
 
   @nn.compact
   def __call__(self, inputs, pose7, modality_mask, *, train: bool = False):
     s = self.spec
+    check_inputs(s, inputs, pose7, modality_mask)
     b, n = modality_mask.shape[:2]
-    if modality_mask.shape != (b, n, len(s.modalities)):
-      raise ValueError(f"modality_mask: expected {(b, n, len(s.modalities))}, got {modality_mask.shape}")
     means, covs = [], []
     for mi, modality in enumerate(s.modalities):
       avail = modality_mask[:, :, mi].reshape(b * n)                   # (B*N,)
@@ -96,16 +94,31 @@ class LateFusion(nn.Module):
 
       def observe(mdl, x, avail, modality=modality):
         # The same backbone modules and names as the early model (masked inputs zeroed before any layer).
-        feat = models.encode_features(mdl.spec, modality, x, avail, train=train)
+        feat = encode_features(mdl.spec, modality, x, avail, train=train)
         tok = Adapter(s.adapter_hidden, s.token_dim, name=f"{modality}_adapter")(feat)  # (B*N, D)
-        return LocalGaussianHead(s.head_hidden, tuple(mdl.mean_scale_cm), s.cov_init_std_cm,
+        return LocalGaussianHead(s.head_hidden, tuple(s.late_mean_scale_cm), s.cov_init_std_cm,
                                  name=f"{modality}_head")(tok)
 
       shapes = (jax.ShapeDtypeStruct((b * n, 3), jnp.float32), jax.ShapeDtypeStruct((b * n, 3, 3), jnp.float32))
-      mean, cov = models.skip_if_absent(self, s, modality, jnp.any(avail), observe, shapes, x, avail)
+      mean, cov = skip_if_absent(self, s, modality, jnp.any(avail), observe, shapes, x, avail)
       means.append(mean.reshape(b, n, 3))
       covs.append(cov.reshape(b, n, 3, 3))
     return {"local_mean": jnp.stack(means, 2), "local_cov": jnp.stack(covs, 2)}
+
+  # The model interface the trainer and the evaluation use (as flexloc.FlexLoc's); no parameters involved.
+
+  HEADLINE = "kalman"  # The late-fusion baseline's own number is its Kalman filter over time.
+  FRAME_ESTIMATOR = "static product-of-Gaussians fusion of the (node, modality) observers, per frame"
+  KALMAN_ESTIMATOR = "multi-observation constant-velocity Kalman filter over all available (node, modality) observers"
+
+  def loss(self, outputs, batch, modality_mask, weight, mse_weight):
+    return training_loss(outputs, batch, modality_mask, weight, mse_weight)
+
+  def global_gaussian(self, outputs, batch, modality_mask):
+    return global_gaussian(outputs, batch, modality_mask)
+
+  def observations(self, outputs, batch, modality_mask):
+    return observations(outputs, batch, modality_mask)
 
 
 # ------------------------------------------------------------------------------------------ transforms
@@ -154,7 +167,7 @@ def fuse_static(mean, cov, available):
           jnp.where(any_obs[:, None, None], fused_cov, NO_OBSERVATION_VAR_CM2 * eye))
 
 
-# ------------------------------------------------------------------------------------------ model hooks
+# ------------------------------------------------------------------------------------------ fusion and loss
 
 
 def global_gaussian(outputs, batch, modality_mask):

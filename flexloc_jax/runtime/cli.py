@@ -22,7 +22,7 @@ def _guard(main):
     from absl import logging as absl_logging
     if not os.environ.get("FLEXLOC_DEBUG"):
       absl_logging.set_verbosity(absl_logging.ERROR)
-    from flexloc_jax import interrupt
+    from flexloc_jax.runtime import interrupt
     try:
       return main(argv)
     except interrupt.Interrupted as e:  # SIGTERM/SIGINT: a clean, requested stop (what was saved is said).
@@ -59,7 +59,7 @@ def _parse_flags(argv):
 
 def run(main, required=()):
   """absl `app.run(main)` with `required` flags marked and user errors reported on one line."""
-  from flexloc_jax import malloc
+  from flexloc_jax.runtime import malloc
   malloc.tune()  # before the XLA runtime starts its threads: step buffers stay mapped (flexloc_jax/malloc.py)
   for name in required:
     flags.mark_flag_as_required(name)

@@ -68,7 +68,9 @@ import numpy as np
 from jax.sharding import AxisType
 
 from flexloc_jax import config as config_lib
-from flexloc_jax import models, sharding, train
+from flexloc_jax import models
+from flexloc_jax.runtime import sharding
+from flexloc_jax.train import trainer as train
 from flexloc_jax.nn.backbones import (WINOGRAD_TILES, conv_patch_grad, max_pool, patch_conv, winograd_conv,
                                       winograd_tile)
 
@@ -722,7 +724,7 @@ def bench_peer(reps: int = 5) -> dict:
   except ImportError:
     return {"skipped": "torch not installed (pip install -e '.[torch]')"}
   from flexloc_jax.nn.backbones import ResNet18
-  from flexloc_jax.torch_resnet import TorchResNet18
+  from flexloc_jax.lab.torch_resnet import TorchResNet18
   x = np.random.default_rng(0).random((4, 270, 480, 3), np.float32)
   variables = ResNet18(64).init(jax.random.key(0), jnp.asarray(x[:1]), train=False)
 

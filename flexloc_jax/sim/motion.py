@@ -1,6 +1,6 @@
 """Synthetic GDTM car motions: following the track, or a random smooth path inside the track area.
 
-Part of the simulator (`flexloc_jax.data.simulate`). A motion is a `Trajectory` sampled at MOTION_RATE_HZ
+Part of the simulator (`flexloc_jax.sim.simulate`). A motion is a `Trajectory` sampled at MOTION_RATE_HZ
 (world metres on the x-z floor plane, seconds from the view start); `Trajectory.at(t)` interpolates it at
 any times (camera/mocap ticks, radar frames, audio samples). Heading follows the velocity with the node
 yaw convention of `sim_scene`: forward = (sin heading, cos heading) in (x, z).
@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from flexloc_jax.data import sim_scene
+from flexloc_jax.sim import scene as sim_scene
 
 MOTION_RATE_HZ = 200.0
 MOTIONS = ("track", "random")

@@ -1,6 +1,6 @@
 """Synthetic GDTM scene: the room, the race track, the car, node poses and the two cameras (ray cast).
 
-Part of the simulator (`flexloc_jax.data.simulate`); pure numpy + cv2, no randomness of its own except
+Part of the simulator (`flexloc_jax.sim.simulate`); pure numpy + cv2, no randomness of its own except
 what the caller passes in as a `numpy.random.Generator`.
 
 World frame (as GDTM's OptiTrack): metres, right-handed, **y up**, ground plane x-z, origin at the track

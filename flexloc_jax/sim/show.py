@@ -1,6 +1,6 @@
 """One figure of one frame of a (synthetic or real) GDTM dataset: every modality of every node, plus a map.
 
-  from flexloc_jax.data import sim_show
+  from flexloc_jax.sim import show as sim_show
   sim_show.show_frames("data/synthetic-cpu", view="test00", frame=0, out_png="frame.png")
 
 or `bin/show_frames --data=DIR [--view=NAME] [--frame=K] --out=FILE.png`. Rows are nodes 1..3; columns are
@@ -22,8 +22,8 @@ import os
 
 import numpy as np
 
-from flexloc_jax.data import sim_scene
-from flexloc_jax.data import sim_sensors
+from flexloc_jax.sim import scene as sim_scene
+from flexloc_jax.sim import sensors as sim_sensors
 
 FRAME_MS = 66
 

@@ -1,0 +1,104 @@
+"""Parts of a split: the frames a run trains on (`data.train_views`, `data.train_fraction`), the frames it holds
+out, and `SubsetSplit`, a view of a cached split restricted to some frames (also the pretraining stage's)."""
+from __future__ import annotations
+
+import collections.abc
+
+import numpy as np
+
+
+class SubsetSplit:
+  """A view of a CachedSplit restricted to some frame indices (the pretraining stage, data.train_views).
+
+  View ids, `view_names` and `meta` stay those of the whole split; `arrays[name]` holds the subset's rows.
+  """
+
+  def __init__(self, split, indices):
+    self.split = split
+    self.indices = np.asarray(indices, np.int64)
+    self.cache_dir = f"{split.cache_dir}[{len(self.indices)} frames]"
+
+  def __len__(self):
+    return len(self.indices)
+
+  def get(self, idx, keys=None):
+    idx = self.indices[np.asarray(idx)]
+    return self.split.get(idx) if keys is None else self.split.get(idx, keys=keys)
+
+  @property
+  def arrays(self) -> dict:
+    """{name: lazily indexed rows}: `arrays[name]` reads the subset's rows of the split's array."""
+    return _SubsetArrays(self.split.arrays, self.indices)
+
+  @property
+  def meta(self) -> dict:
+    return self.split.meta
+
+  @property
+  def view_names(self) -> list:
+    return self.split.view_names
+
+  @property
+  def num_views(self) -> int:
+    return self.split.num_views
+
+  @property
+  def modalities(self) -> tuple:
+    return self.split.modalities
+
+
+class _SubsetArrays(collections.abc.Mapping):
+  def __init__(self, arrays, indices):
+    self._arrays, self._indices = arrays, indices
+
+  def __getitem__(self, name):
+    return np.asarray(self._arrays[name][self._indices])
+
+  def __iter__(self):
+    return iter(self._arrays)
+
+  def __len__(self):
+    return len(self._arrays)
+
+
+def train_view_frames(config, train_split) -> tuple[np.ndarray, np.ndarray]:
+  """(trained rows, held-out rows) of the train split under `data.train_views` and `data.train_fraction`.
+
+  The trained views are `data.train_views` (indices within the split or view names; () = all). Of each,
+  its frames in time order are split at `train_fraction`: the first part is trained on, the rest held out
+  (bin/evaluate --split=heldout). The defaults train on every row and hold out none.
+  """
+  d = config.data
+  names = list(train_split.view_names)
+  view = np.asarray(train_split.arrays["view"][:])
+  if not 0 < d.train_fraction <= 1:
+    raise ValueError(f"config.data.train_fraction: expected in (0, 1], got {d.train_fraction}")
+  chosen = []
+  for v in (d.train_views or range(len(names))):
+    if isinstance(v, str) and v in names:
+      chosen.append(names.index(v))
+    elif isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 <= v < len(names):
+      chosen.append(int(v))
+    else:
+      raise ValueError(f"config.data.train_views: {v!r} is not a train view (indices 0..{len(names) - 1} or "
+                       f"names {', '.join(names)})")
+  if d.train_views and config.pretrain.enabled and config.pretrain.view not in chosen:
+    raise ValueError(f"config.pretrain.view {config.pretrain.view} is not among config.data.train_views "
+                     f"{tuple(d.train_views)}: pretraining would see untrained views")
+  timestamp = np.asarray(train_split.arrays["timestamp"][:])
+  trained, held_out = [], []
+  for v in sorted(set(chosen)):
+    rows = np.nonzero(view == v)[0]
+    rows = rows[np.argsort(timestamp[rows], kind="stable")]
+    cut = len(rows) if d.train_fraction >= 1 else int(round(d.train_fraction * len(rows)))
+    trained.append(rows[:cut])
+    held_out.append(rows[cut:])
+  cat = lambda parts: np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
+  return cat(trained), cat(held_out)
+
+
+def restrict_train_split(config, train_split):
+  """The train split itself by default, else the SubsetSplit of the rows `train_view_frames` trains on."""
+  if not config.data.train_views and config.data.train_fraction >= 1:
+    return train_split
+  return SubsetSplit(train_split, train_view_frames(config, train_split)[0])

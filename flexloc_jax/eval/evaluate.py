@@ -1,0 +1,197 @@
+"""Evaluation of trained workdirs on held-out views: `bin/evaluate --workdir=DIR [--workdir=DIR2 ...]`, and the
+trainer's final test (`test_checkpoint`), through the same prediction pass and metrics.
+
+  >>> evaluate.evaluate(["runs/condconv-s0", "runs/condconv-s1"], out_dir="runs/eval-condconv", smooth=True)
+
+Stages:
+  1. runs: each workdir's config and model variables (eval/runs.py). All runs must be the same variant (seeds
+     may differ);
+  2. predictions: every frame of every view of the split, all modalities present (the data's availability
+     mask only), and again for each modality subset (masking `modality_mask`; eval/predict.py);
+  3. estimators per run: `frame` (the model's per-frame global Gaussian; for late fusion the static product of
+     its observers) and `kalman` (eval/kalman.py, per view, over the model's observations: always for a model
+     whose headline it is, the late-fusion baseline; with `smooth` for the others too);
+  4. metrics per view and overall, aggregated as mean +- std over runs (seeds), like the paper's Table I
+     (eval/metrics.py);
+  5. outputs in `out_dir` (default `<first workdir>/eval`): report.md, report.json, cdf.png, cdf.csv,
+     predictions.csv, summary.json, trajectory.png (eval/report.py).
+
+Unlike the reference's scripts (docs/DATA.md, "Reference evaluation scripts") every frame counts (no skipped
+batch of one), there is no frame offset between prediction and truth, the distance is Euclidean (not
+sqrt(MSE)), outputs are overwritten (not appended), and the Kalman filter restarts per view.
+
+Shape letters: F frames of the split, K observers per frame.
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Optional, Sequence
+
+import numpy as np
+
+from flexloc_jax.eval import kalman, metrics, report
+from flexloc_jax.eval.predict import POSES, jit_eval_step, modality_subsets, predict
+from flexloc_jax.eval.runs import EVAL_SPLITS, Run, check_same_variant, load_run, open_eval_split
+from flexloc_jax.runtime import checkpointing
+from flexloc_jax.runtime.log import log
+
+
+def estimates(model, frames: dict, out: dict, smooth: bool, std_acc: float) -> dict:
+  """{estimator: (mean (F, 2), cov (F, 2, 2))} of one run and one modality subset: the per-frame Gaussian,
+  and a Kalman filter over the model's observations when it is the model's headline or `smooth`."""
+  est = {"frame": (out["mean"].astype(np.float64), out["cov"].astype(np.float64))}
+  if model.HEADLINE == "kalman" or smooth:
+    m, c = kalman.filter_by_view(out["obs_mean"], out["obs_cov"], out["obs_mask"], frames["view"],
+                                 frames["frame"], frames["timestamp"], std_acc)
+    est["kalman"] = (m.astype(np.float64), c.astype(np.float64))
+  return est
+
+
+def _evaluate_run(run: Run, split_data, subsets, batch_size: int, pose: str, smooth: bool, std_acc: float):
+  """One run over every subset -> (frames, {subset: {estimator: per_view_stats}}, {subset: frames without
+  input}, the 'all' subset's estimates)."""
+  frames, outs = predict(jit_eval_step(run.model), run.variables, split_data, batch_size, subsets=subsets,
+                         pose=pose)
+  stats, no_input, est_all = {}, {}, None
+  for name, _ in subsets:
+    est = estimates(run.model, frames, outs[name], smooth, std_acc)
+    stats[name] = {e: metrics.per_view_stats(metrics.frame_metrics(m, c, frames["target"]), frames["view"],
+                                             split_data.view_names) for e, (m, c) in est.items()}
+    no_input[name] = int((~outs[name]["has_input"]).sum())
+    if name == "all":
+      est_all = est
+  return frames, stats, no_input, est_all
+
+
+def _run_label(run: Run, runs: Sequence[Run]) -> str:
+  names = [os.path.basename(r.workdir.rstrip("/")) for r in runs]
+  name = os.path.basename(run.workdir.rstrip("/"))
+  return name if names.count(name) == 1 else f"{name}#{[r is run for r in runs].index(True)}"
+
+
+def _document(runs, run_docs, subset_stats, subset_no_input, subsets, split, split_data, pose, std_acc) -> dict:
+  """report.json's document from the per-run results."""
+  config, model = runs[0].config, runs[0].model
+  modalities = tuple(config.data.modalities)
+  per_run_stats = [r["stats"] for r in run_docs]
+  estimator_names = list(per_run_stats[0])
+  estimators_doc = {"frame": model.FRAME_ESTIMATOR}
+  if "kalman" in estimator_names:
+    estimators_doc["kalman"] = f"{model.KALMAN_ESTIMATOR}, per view, causal, std_acc {std_acc:.1f} cm/s^2"
+  mean_std = metrics.mean_std
+  return {
+      "split": split,
+      "pose": pose,
+      "data_root": os.path.dirname(split_data.meta["split_dir"]),
+      "variant": {"conditioning": report.variant_label(config), "size": config.size},
+      "modalities": list(modalities),
+      "headline": model.HEADLINE,
+      "estimators": estimators_doc,
+      "runs": [{"label": r["label"], "workdir": r["run"].workdir, "seed": r["seed"], "step": r["step"],
+                "checkpoint": r["checkpoint"], "val_mean_dist_cm": r["val"], "estimators": r["stats"]}
+               for r in run_docs],
+      "aggregate": {e: metrics.aggregate([s[e] for s in per_run_stats]) for e in estimator_names},
+      "modality_subsets": {
+          name: {"modalities": [m for m, k in zip(modalities, keep) if k],
+                 "frames_without_input": subset_no_input[name],
+                 "estimators": {e: {"view_average_cm": mean_std([s[e]["view_average_cm"] for s in subset_stats[name]]),
+                                    "views": {v: mean_std([s[e]["views"][v]["mean_cm"] for s in subset_stats[name]])
+                                              for v in subset_stats[name][0][e]["views"]}}
+                                for e in estimator_names}}
+          for name, keep in subsets},
+      "availability": metrics.availability(run_docs[0]["frames"], modalities, split_data.view_names),
+      "definitions": {
+          "coverage": metrics.COVERAGE_DEFINITION,
+          "error": "Euclidean distance between predicted and true (x, z), cm; std_cm is the std over frames",
+          "view_average_cm": "mean of the per-view mean errors (the paper's average column)",
+          "seeds": "mean and sample std (ddof 1) over runs; std null with one run",
+          "nll": "mean over frames of -log N(gt; mean, cov), 2-D, including log(2 pi); cm units",
+      },
+  }
+
+
+def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str = "test", smooth: bool = False,
+             data_root: Optional[str] = None, std_acc: float = kalman.DEFAULT_STD_ACC_CM_S2,
+             trajectory_view: Optional[str] = None, batch_size: Optional[int] = None,
+             with_summary: bool = True, pose: str = "true", subsets: bool = True) -> dict:
+  """Evaluates the workdirs (seeds of one variant) on `split`; writes the outputs; returns report.json's dict.
+  `pose="rolled"` gives each node the next node's pose (`predict.roll_poses`): how much the model relies on it.
+  `subsets=False` evaluates all modalities only, not also each modality subset (`modality_subsets`)."""
+  if not workdirs:
+    raise ValueError("--workdir: give at least one workdir")
+  if pose not in POSES:
+    raise ValueError(f"--pose={pose}: expected one of {', '.join(POSES)}")
+  if split not in EVAL_SPLITS:
+    raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(EVAL_SPLITS)}")
+  # 1. Runs.
+  runs = [load_run(w) for w in workdirs]
+  check_same_variant(runs)
+  config = runs[0].config
+  out_dir = os.path.abspath(out_dir or os.path.join(runs[0].workdir, "eval"))
+  split_data = open_eval_split(config, split, data_root)
+  view_names = split_data.view_names
+  if trajectory_view is not None and trajectory_view not in view_names:
+    raise ValueError(f"--trajectory_view={trajectory_view}: not a view of {split} ({', '.join(view_names)})")
+  all_subsets = modality_subsets(tuple(config.data.modalities))
+  subsets = all_subsets if subsets else all_subsets[:1]
+  bs = int(batch_size or config.train.eval_batch_size)
+
+  # 2-4. Predictions, estimators, metrics.
+  run_docs, subset_stats, subset_no_input = [], {name: [] for name, _ in subsets}, {}
+  for run in runs:
+    log(f"evaluate: {run.workdir} (step {run.step}) on {split}: {len(split_data)} frames, "
+        f"{len(subsets)} modality subsets" + (", poses rolled" if pose == "rolled" else ""))
+    frames, stats, subset_no_input, est = _evaluate_run(run, split_data, subsets, bs, pose, smooth, std_acc)
+    for name, _ in subsets:
+      subset_stats[name].append(stats[name])
+    val = (run.meta.get("val") or {}).get("mean_dist_cm")
+    checkpoint = "best" if os.path.isdir(os.path.join(run.workdir, "best", str(run.step))) else "latest"
+    run_docs.append({"run": run, "frames": frames, "est": est, "label": _run_label(run, runs), "seed": run.seed,
+                     "step": run.step, "checkpoint": checkpoint, "val": val, "stats": stats["all"]})
+    log(f"evaluate: {run_docs[-1]['label']}: " + ", ".join(
+        f"{e} {s['view_average_cm']:.2f} cm" for e, s in stats["all"].items()))
+  doc = _document(runs, run_docs, subset_stats, subset_no_input, subsets, split, split_data, pose, std_acc)
+
+  # 5. Outputs.
+  os.makedirs(out_dir, exist_ok=True)
+  if with_summary:
+    log("evaluate: model summary (params, MACs) of the variant and of the unconditioned model")
+    doc["summary"] = report.model_summary(config)
+    with open(os.path.join(out_dir, "summary.json"), "w") as fh:
+      json.dump(doc["summary"], fh, indent=2)
+  report.write_outputs(out_dir, doc, run_docs, view_names, trajectory_view)
+  agg = doc["aggregate"][doc["headline"]]
+  log(f"evaluate: {doc['headline']}: view average {report.fmt(agg['view_average_cm'])} cm; per view " +
+      ", ".join(f"{v} {report.fmt(s['mean_cm'])}" for v, s in agg["views"].items()) + f"; outputs in {out_dir}")
+  return doc
+
+
+def test_checkpoint(model, config, workdir: str, split, template_variables, eval_step, mesh) -> dict:
+  """bin/train's final stage: the best (else latest) checkpoint on the test split -> results.json entries.
+
+  Keys `best_step`, `test` (mean_dist_cm, median_dist_cm, median_mse, frames), `test_per_view` (mean error per
+  view, cm) of the per-frame estimate, `test_availability` (per view: frames, and frames with each modality on
+  any node / per node, as bin/evaluate's report); for a model whose headline is its Kalman filter (late
+  fusion) also `test_kalman` and `test_kalman_per_view`. Empty when there is no checkpoint.
+  `template_variables` fixes the structure and the shardings to restore into; `eval_step` is the trainer's
+  (`jit_eval_step` over `mesh`), so every process gets every prediction.
+  """
+  try:
+    variables, meta, step = checkpointing.restore_model(workdir, template_variables)
+  except FileNotFoundError:
+    return {}
+  frames, outs = predict(eval_step, variables, split, int(config.train.eval_batch_size), mesh=mesh)
+  est = estimates(model, frames, outs["all"], False, kalman.DEFAULT_STD_ACC_CM_S2)
+  results = {"best_step": int(step)}
+  for name, (mean, _) in est.items():
+    key = "test" if name == "frame" else f"test_{name}"
+    results[key] = metrics.distance_metrics(mean, frames["target"])
+    results[f"{key}_per_view"] = metrics.per_view_distance(mean, frames["target"], frames["view"], split.view_names)
+  # Missing sensors are masked, not zero-filled data: say how many frames each view had per modality.
+  results["test_availability"] = metrics.availability(frames, tuple(config.data.modalities), split.view_names)
+  log(f"test (checkpoint step {step}): mean {results['test']['mean_dist_cm']:.2f} cm over "
+      f"{results['test']['frames']} frames; per view " +
+      ", ".join(f"{k} {v:.1f}" for k, v in results["test_per_view"].items()) +
+      (f"; Kalman {results['test_kalman']['mean_dist_cm']:.2f} cm" if "test_kalman" in results else ""))
+  return results

@@ -1,0 +1,123 @@
+"""The one evaluation step and the one prediction pass, used by bin/evaluate and by the trainer's validation
+and final test alike.
+
+  eval_step = jit_eval_step(model)                                   # or over a mesh, with shardings
+  frames, outs = predict(eval_step, variables, split, batch_size, subsets=modality_subsets(modalities))
+  outs["all"]["mean"]                                                # (F, 2) cm, frame order
+
+`eval_step(variables, batch, keep)` gives the model's per-frame global Gaussian with the modalities of `keep`
+(M,) and the Gaussians a Kalman filter over time takes (`obs_*`): every model answers the same questions
+(models/__init__.py), so nothing here asks which model it is.
+
+Shape letters: B batch, F frames of the split, N nodes, M modalities, K observers per frame.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flexloc_jax.data import MODALITY_LABELS, pipeline
+from flexloc_jax.data.batch import FRAME_KEYS, POSE_KEYS, host_inputs
+from flexloc_jax.runtime import sharding
+
+POSES = ("true", "rolled")
+
+
+def modality_subsets(modalities: Sequence[str]) -> list:
+  """[(name, keep (M,) bool)]: all modalities first, then each alone, then all without the camera."""
+  m = tuple(modalities)
+  out = [("all", np.ones(len(m), bool))]
+  if len(m) > 1:
+    out += [(f"{MODALITY_LABELS.get(x, x)} only", np.array([y == x for y in m])) for x in m]
+    if "camera" in m:
+      out.append(("all but camera", np.array([y != "camera" for y in m])))
+  return out
+
+
+def make_eval_step(model):
+  """`eval_step(variables, batch, keep (M,) bool) -> dict`: 'mean' (B, 2), 'cov' (B, 2, 2) of the per-frame
+  global Gaussian in cm, 'has_input' (B,), and the filter's observations 'obs_mean' (B, K, 2), 'obs_cov'
+  (B, K, 2, 2), 'obs_mask' (B, K)."""
+  spec = model.spec
+
+  def eval_step(variables, batch, keep):
+    mask = batch["modality_mask"] & keep[None, None, :]               # (B, N, M)
+    inputs = {k: batch[k] for k in spec.modalities}
+    outputs = model.apply(variables, inputs, batch["pose7"], mask, train=False)
+    mean, cov = model.global_gaussian(outputs, batch, mask)
+    obs_mean, obs_cov, obs_mask = model.observations(outputs, batch, mask)
+    return {"mean": mean, "cov": cov, "has_input": jnp.any(mask, axis=(1, 2)), "obs_mean": obs_mean,
+            "obs_cov": obs_cov, "obs_mask": obs_mask}
+
+  return eval_step
+
+
+def jit_eval_step(model, variables_sharding=None, batch_sharding=None):
+  """`make_eval_step` jitted: plainly (host batches to the default device), or over `batch_sharding`'s mesh
+  with the outputs replicated, so every process has them all."""
+  step = make_eval_step(model)
+  if batch_sharding is None:
+    return jax.jit(step)
+  repl = sharding.replicated(batch_sharding.mesh)
+  return jax.jit(step, in_shardings=(variables_sharding, batch_sharding, repl), out_shardings=repl)
+
+
+def roll_poses(batch: dict) -> dict:
+  """The batch with every node given the next node's pose (node i <- node (i + 1) mod N): wrong poses of
+  the same scene, to measure how much a model relies on the pose (`--pose=rolled`). The sensor data, the
+  targets and the recorded poses of the outputs stay true."""
+  n = batch["pose7"].shape[1]
+  if n < 2:
+    raise ValueError(f"--pose=rolled: the split has {n} node per frame; rolling the poses needs at least 2")
+  return {**batch, **{k: np.roll(batch[k], -1, axis=1) for k in POSE_KEYS}}
+
+
+def _batches(split, batch_size: int, mesh):
+  """(device batch, host batch of FRAME_KEYS) pairs over `split` in frame order. With a mesh each process
+  reads only its rows of each batch for the model, plus the few frame columns of the whole batch."""
+  if mesh is None:
+    for b in pipeline.BatchIterator(split, batch_size, shuffle=False, drop_remainder=False):
+      yield {k: jnp.asarray(v) for k, v in host_inputs(b).items()}, b, b
+    return
+  batch_sh = sharding.batch_sharding(mesh)
+  index, count = sharding.process_shard(batch_sh, batch_size)
+  local = pipeline.BatchIterator(split, batch_size, shuffle=False, drop_remainder=False, shard_index=index,
+                                 shard_count=count)
+  meta = pipeline.BatchIterator(split, batch_size, shuffle=False, drop_remainder=False,
+                                keys=FRAME_KEYS) if count > 1 else None
+  for b in local:
+    yield batch_sh, b, (next(meta) if meta else b)
+
+
+def predict(eval_step, variables, split, batch_size: int, *, subsets: Optional[Sequence] = None, mesh=None,
+            pose: str = "true") -> tuple[dict, dict]:
+  """One pass over `split` in frame order -> (frames: the FRAME_KEYS columns of its rows, {subset name:
+  eval_step outputs}), host arrays of the valid rows. `subsets`: [(name, keep (M,))], default all modalities.
+  `mesh`: None for a plain `jit_eval_step`, else the mesh of a sharded one. `pose`: "true", or "rolled"
+  (`roll_poses`) for the model's inputs."""
+  if pose not in POSES:
+    raise ValueError(f"pose={pose!r}: expected one of {POSES}")
+  if subsets is None:
+    subsets = [("all", np.ones(len(split.modalities), bool))]
+  keeps = [(name, jnp.asarray(keep)) for name, keep in subsets]
+  frames = {k: [] for k in FRAME_KEYS}
+  outs = {name: {} for name, _ in subsets}
+  for device, local, batch in _batches(split, batch_size, mesh):
+    if pose == "rolled":
+      local = roll_poses(local)
+    if mesh is None:
+      device_batch = {k: jnp.asarray(v) for k, v in host_inputs(local).items()}
+    else:
+      device_batch = sharding.shard_batch(host_inputs(local), device, batch_size)
+    valid = batch["valid"]
+    for name, keep in keeps:
+      for k, v in sharding.to_host(eval_step(variables, device_batch, keep)).items():
+        outs[name].setdefault(k, []).append(np.asarray(v)[valid])
+    for k in frames:
+      frames[k].append(batch[k][valid])
+  frames = {k: np.concatenate(v) for k, v in frames.items()}
+  outs = {name: {k: np.concatenate(v) for k, v in o.items()} for name, o in outs.items()}
+  return frames, outs

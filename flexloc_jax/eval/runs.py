@@ -1,0 +1,177 @@
+"""Restoring trained workdirs for evaluation: each one's config (its `config.json` over the current defaults of
+its variant and size, so lists become tuples again and keys added since keep their defaults) and its model
+variables only (best checkpoint, else the latest; never the optimizer), and the split to evaluate."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Optional, Sequence
+
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+
+from flexloc_jax import config as config_lib
+from flexloc_jax import models
+from flexloc_jax.data import pipeline
+from flexloc_jax.data.subsets import SubsetSplit, train_view_frames
+from flexloc_jax.runtime import checkpointing
+from flexloc_jax.validation import validate_config
+
+SPLITS = ("train", "val", "test")
+# Also evaluable: "heldout", the train-split frames a run held out (config.data.train_views / train_fraction).
+EVAL_SPLITS = SPLITS + ("heldout",)
+
+
+def _overlay(base: ml_collections.ConfigDict, saved: dict, where: str, path: str) -> None:
+  """Writes `saved` values into `base` in place; tuples stay tuples, unknown saved keys are ignored."""
+  for key, value in saved.items():
+    if key not in base:
+      continue  # A field removed since the run: it cannot matter to the current code.
+    name = f"{where}.{key}"
+    current = base[key]
+    try:
+      if isinstance(current, ml_collections.ConfigDict):
+        if not isinstance(value, dict):
+          raise TypeError(f"expected a dict, got {type(value).__name__}")
+        _overlay(current, value, name, path)
+      elif isinstance(current, tuple):
+        base[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+      else:
+        base[key] = value
+    except (TypeError, ValueError) as e:
+      raise ValueError(f"{path}: {name}: {e}") from None
+
+
+def saved_variant(saved: dict) -> str:
+  """The variant of a saved config dict. Runs from before `model.name` existed said 'late' as a conditioning;
+  such a config is read as the late model with no conditioning (it is rewritten in place)."""
+  model = saved["model"]
+  if model.get("conditioning") == "late":
+    model["conditioning"], model["name"] = "none", "late"
+  return "late" if model.get("name") == "late" else model["conditioning"]
+
+
+def load_config(workdir: str) -> ml_collections.ConfigDict:
+  """The run's config: `<workdir>/config.json` over the defaults of its conditioning and size."""
+  path = os.path.join(workdir, "config.json")
+  if not os.path.isdir(workdir):
+    raise FileNotFoundError(f"--workdir={workdir}: no such directory")
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{path}: missing (a bin/train workdir holds config.json)")
+  try:
+    with open(path) as fh:
+      saved = json.load(fh)
+    variant = saved_variant(saved)
+    size = saved["size"]
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise ValueError(f"{path}: not a config written by bin/train ({type(e).__name__}: {e})") from None
+  try:
+    config = config_lib.get_config(variant, size)
+  except ValueError as e:
+    raise ValueError(f"{path}: {e}") from None
+  _overlay(config, saved, "config", path)
+  return config
+
+
+@dataclasses.dataclass(eq=False)  # identity comparison: fields hold arrays
+class Run:
+  """One restored workdir."""
+  workdir: str
+  config: ml_collections.ConfigDict
+  model: object
+  variables: dict
+  step: int
+  meta: dict
+
+  @property
+  def seed(self) -> int:
+    return int(self.config.seed)
+
+
+
+def _check_no_extra_leaves(workdir: str, abstract) -> None:
+  """checkpointing.check_shapes finds leaves the checkpoint lacks; this finds leaves the config lacks."""
+  for kind in ("best", "checkpoints"):
+    directory = os.path.join(workdir, kind)
+    steps = [int(d) for d in os.listdir(directory) if d.isdigit()] if os.path.isdir(directory) else []
+    if not steps:
+      continue
+    item = os.path.join(directory, str(max(steps)), "model")
+    saved = ocp.StandardCheckpointer().metadata(item)
+    saved = getattr(saved, "item_metadata", saved)
+    saved = getattr(saved, "tree", saved)
+    want = {jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    for key_path, _ in jax.tree_util.tree_flatten_with_path(saved)[0]:
+      name = jax.tree_util.keystr(key_path)
+      if name not in want:
+        raise ValueError(f"{item}: the checkpoint has {name}, which the config's model lacks; "
+                         f"it does not match {workdir}/config.json")
+    return
+
+
+def load_run(workdir: str) -> Run:
+  """Config, model and restored model variables (best checkpoint, else latest) of one workdir."""
+  workdir = os.path.abspath(workdir)
+  config = load_config(workdir)
+  try:
+    validate_config(config)
+  except ValueError as e:
+    raise ValueError(f"{workdir}/config.json: {e}") from None
+  model = models.build_model(config)
+  abstract = models.abstract_variables(model, config)
+  if not any(os.path.isdir(os.path.join(workdir, d)) and any(s.isdigit() for s in os.listdir(os.path.join(workdir, d)))
+             for d in ("best", "checkpoints")):
+    raise FileNotFoundError(f"{workdir}: no checkpoint (expected {workdir}/best/<step> or "
+                            f"{workdir}/checkpoints/<step>; has bin/train run a validation yet?)")
+  _check_no_extra_leaves(workdir, abstract)
+  variables, meta, step = checkpointing.restore_model(workdir, abstract)
+  return Run(workdir, config, model, variables, int(step), dict(meta or {}))
+
+
+_SAME_VARIANT_IGNORED = ("seed", "data.root", "data.cache_dir", "data.simulate_if_missing", "data.sim_seed",
+                         "data.sim_preset", "model.imagenet_weights")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, dict):
+      out.update(_flat(v, f"{prefix}{k}."))
+    else:
+      out[f"{prefix}{k}"] = v
+  return out
+
+
+def check_same_variant(runs: Sequence[Run]) -> None:
+  """All runs share the model, data and size config (seeds and data locations may differ)."""
+  first = _flat(runs[0].config.to_dict())
+  for run in runs[1:]:
+    other = _flat(run.config.to_dict())
+    for key in sorted(set(first) | set(other)):
+      if key in _SAME_VARIANT_IGNORED or not (key.startswith(("model.", "data.")) or key == "size"):
+        continue
+      if first.get(key) != other.get(key):
+        raise ValueError(f"--workdir={run.workdir}: config.{key} = {other.get(key)!r} differs from "
+                         f"{first.get(key)!r} in {runs[0].workdir}; aggregate only seeds of one variant")
+
+
+
+def open_eval_split(config, split: str, data_root: Optional[str] = None):
+  """The cached split `split` of the run's dataset (never simulated here)."""
+  if split not in EVAL_SPLITS:
+    raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(EVAL_SPLITS)}")
+  root = os.path.abspath(data_root or config.data.root)
+  if split == "heldout":  # The frames of the trained views after config.data.train_fraction (never trained on).
+    full = open_eval_split(config, "train", data_root)
+    rows = train_view_frames(config, full)[1]
+    if not len(rows):
+      raise ValueError("--split=heldout: the run holds out no frames (config.data.train_fraction is 1)")
+    return SubsetSplit(full, rows)
+  split_dir = os.path.join(root, split)
+  if not os.path.isdir(split_dir):
+    raise FileNotFoundError(f"{split_dir}: split directory missing (data root from "
+                            f"{'--data_root' if data_root else 'config.data.root'})")
+  return pipeline.open_split(split_dir, config.data, config.data.cache_dir or None)
+

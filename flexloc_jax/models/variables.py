@@ -1,0 +1,94 @@
+"""Model variables without training: dummy inputs, initialisation, abstract shapes, and masks and counts over
+the parameter tree (frozen ResNet stages, CLN's pose networks, conditioning parameters)."""
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from flexloc_jax.models.spec import COND_PREFIX, ModelSpec
+from flexloc_jax.nn.backbones import resnet_frozen_prefixes
+
+
+def dummy_inputs(config, batch_size: int = 1, dtype=jnp.float32):
+  """Zero inputs of the configured shapes: (inputs dict, pose7, modality_mask), all modalities present."""
+  d = config.data
+  n = d.num_nodes
+  shapes = {"camera": (*d.camera_hw, 3), "depth": tuple(d.depth_hw), "audio": (d.audio_channels, d.audio_len),
+            "radar": tuple(d.radar_hw)}
+  inputs = {m: jnp.zeros((batch_size, n) + shapes[m], dtype) for m in d.modalities}
+  pose = jnp.tile(jnp.array([0, 0, 0, 1, 0, 0, 0], dtype), (batch_size, n, 1))
+  mask = jnp.ones((batch_size, n, len(d.modalities)), bool)
+  return inputs, pose, mask
+
+
+def init_variables(model: nn.Module, rng: jax.Array, config, batch_size: int = 2):
+  """Initialises {'params', 'batch_stats'} (always both; batch_stats may be empty) from dummy inputs of the
+  configured shapes.
+
+  Jitted: one XLA compilation is much cheaper than compiling each of the hundreds of eager init ops.
+  The init program runs once, so it is compiled with XLA's backend optimisations off, which cuts its
+  compile time on CPU (docs/PERFORMANCE.md); values agree with the optimised build to float rounding.
+  """
+  inputs, pose, mask = dummy_inputs(config, batch_size)
+
+  def init(rng, inputs, pose, mask):
+    v = model.init({"params": rng, "dropout": rng}, inputs, pose, mask, train=False)
+    # Always both collections: a model with no BatchNorm anywhere (cpu-size CLN: the SmallCNNs' norms are
+    # conditional, the radar/audio ViTs use LayerNorm) has no 'batch_stats', but the train state (and so every
+    # checkpoint) holds an empty one, and a restore template must have the same structure.
+    return {"params": v["params"], "batch_stats": v.get("batch_stats", {})}
+
+  if isinstance(rng, jax.core.Tracer):  # under jax.eval_shape / jit: trace the init, do not compile it
+    return init(rng, inputs, pose, mask)
+  lowered = jax.jit(init).lower(rng, inputs, pose, mask)
+  try:
+    compiled = lowered.compile(compiler_options=INIT_COMPILER_OPTIONS)
+  except Exception:  # a backend that rejects the options: compile normally
+    compiled = lowered.compile()
+  return compiled(rng, inputs, pose, mask)
+
+
+def abstract_variables(model: nn.Module, config, batch_size: int = 1):
+  """Shapes and dtypes of {'params', 'batch_stats'} (jax.ShapeDtypeStruct leaves), without compiling."""
+  return jax.eval_shape(lambda rng: init_variables(model, rng, config, batch_size), jax.random.key(0))
+
+
+INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _path_names(path) -> list[str]:
+  return [str(getattr(p, "key", p)) for p in path]
+
+
+def frozen_mask(params, spec: ModelSpec):
+  """Pytree of bools, True for parameters that train (the ResNets' frozen stem/stages are False)."""
+  prefixes = resnet_frozen_prefixes(spec.resnet_frozen_stages)
+
+  def trainable(path, _):
+    names = _path_names(path)
+    if len(names) >= 2 and names[0] in ("camera_backbone", "depth_backbone"):
+      return not any(names[1].startswith(p) for p in prefixes)
+    return True
+
+  return jax.tree_util.tree_map_with_path(trainable, params)
+
+
+def pose_expand_mask(params):
+  """Pytree of bools, True for the parameters of CLN's PoseExpand networks (`cond_expand_<modality>`)."""
+  return jax.tree_util.tree_map_with_path(
+      lambda path, _: any(n.startswith(f"{COND_PREFIX}expand_") for n in _path_names(path)), params)
+
+
+def count_params(params, predicate=None) -> int:
+  """Number of parameters, optionally only those whose path satisfies `predicate(names)`."""
+  total = 0
+  for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+    if predicate is None or predicate(_path_names(path)):
+      total += int(leaf.size)
+  return total
+
+def is_conditioning(names) -> bool:
+  """True for parameters of the pose networks (any module named `cond_*`)."""
+  return any(n.startswith(COND_PREFIX) for n in names)
+

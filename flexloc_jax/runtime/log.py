@@ -1,0 +1,56 @@
+"""Progress lines and metrics: one logger for every stage (process 0 only) and the JSONL metric writer."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+
+def log(msg: str) -> None:
+  """A progress line on stderr, from process 0 only."""
+  if jax.process_count() == 1 or jax.process_index() == 0:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def fmt_eta(seconds: float) -> str:
+  """`1h05m` or `4m09s`."""
+  seconds = max(0, int(seconds))
+  h, rem = divmod(seconds, 3600)
+  m, s = divmod(rem, 60)
+  return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+class MetricWriter:
+  """JSONL metrics in the workdir (appended across resumes), plus TensorBoard when tensorboardX exists."""
+
+  def __init__(self, workdir: str, active: bool = True):
+    self.path = os.path.join(workdir, "metrics.jsonl")
+    self.active = active  # False on processes other than 0: they write nothing.
+    self.tb = None
+    if not active:
+      return
+    try:
+      from tensorboardX import SummaryWriter  # optional extra: pip install -e '.[tensorboard]'
+      self.tb = SummaryWriter(os.path.join(workdir, "tb"))
+    except ImportError:
+      pass
+
+  def write(self, step: int, kind: str, metrics: dict) -> None:
+    if not self.active:
+      return
+    row = {"step": int(step), "kind": kind, "time": time.time(),
+           **{k: (float(v) if np.ndim(v) == 0 else v) for k, v in metrics.items()}}
+    with open(self.path, "a") as fh:
+      fh.write(json.dumps(row) + "\n")
+    if self.tb is not None:
+      for k, v in metrics.items():
+        if np.ndim(v) == 0:
+          self.tb.add_scalar(f"{kind}/{k}", float(v), step)
+
+  def close(self) -> None:
+    if self.tb is not None:
+      self.tb.close()

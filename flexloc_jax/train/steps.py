@@ -1,0 +1,99 @@
+"""The jitted train step: modality dropout, the model's own loss, Adam, and the guards that keep the last good
+state when a step goes wrong.
+
+BatchNorm, as the reference does (docs/ARCHITECTURE.md, "BatchNorm in training"): every BatchNorm, also in the
+frozen ResNet stages, runs in training mode during training (batch statistics, running statistics updated);
+evaluation uses the running statistics. Frozen stages only stop their parameters from changing.
+
+Shape letters: B batch, N nodes, M modalities.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from flexloc_jax import models
+from flexloc_jax.runtime import sharding
+from flexloc_jax.train.state import TrainState
+
+
+def draw_modality_keep(rng: jax.Array, rows: int, num_modalities: int, keep_prob: float) -> jax.Array:
+  """(rows, M) bool: each modality kept with `keep_prob`, each row redrawn until it keeps at least one.
+
+  This is the reference's rule (docs/ARCHITECTURE.md, "Modality dropout"): with p = 0.5 it is a uniform draw
+  over the 2^M - 1 non-empty subsets. Rows are independent, so only empty rows are redrawn.
+  """
+  def draw(i):
+    return jax.random.bernoulli(jax.random.fold_in(rng, i), keep_prob, (rows, num_modalities))
+
+  def not_done(carry):
+    return ~jnp.all(jnp.any(carry[1], axis=-1))
+
+  def redraw(carry):
+    i, keep = carry
+    fresh = draw(i)
+    return i + 1, jnp.where(jnp.any(keep, axis=-1, keepdims=True), keep, fresh)
+
+  return jax.lax.while_loop(not_done, redraw, (jnp.int32(1), draw(0)))[1]
+
+
+def make_train_step(model, config, tx: optax.GradientTransformation) -> Callable:
+  """The pure step `train_step(state, batch, rng) -> (state, metrics)`; jit it once.
+
+  Modality dropout is drawn from `rng` (per batch, or per sample with `train.per_sample_dropout`) and
+  AND-ed into the availability mask. A non-finite loss or gradient leaves the state unchanged and reports
+  `finite = False`, a gradient norm above `train.max_grad_norm` likewise with `exploded = True`, so the
+  caller can stop with the last good state intact.
+  """
+  t = config.train
+  num_modalities = len(model.spec.modalities)
+
+  def train_step(state: TrainState, batch, rng):
+    trainable = models.frozen_mask(state.params, model.spec)  # static bools, from the parameter names
+    keep_rng, dropout_rng = jax.random.split(rng)
+    b = batch["target"].shape[0]
+    keep = draw_modality_keep(keep_rng, b if t.per_sample_dropout else 1, num_modalities, t.modality_keep_prob)
+    mask = batch["modality_mask"] & keep[:, None, :]                 # (B, N, M)
+    # A sample whose kept modalities are all missing has no tokens: it gives no loss.
+    weight = batch["valid"] & jnp.any(mask, axis=(1, 2))
+    inputs = {k: batch[k] for k in model.spec.modalities}
+
+    def loss_fn(params):
+      # Frozen stages get no weight gradients: stop_gradient lets XLA drop their backward entirely (with
+      # the stem and layer1..K frozen, nothing before layer K+1 needs a gradient at all).
+      params = jax.tree.map(lambda p, keep: p if keep else jax.lax.stop_gradient(p), params, trainable)
+      outputs, updates = model.apply(
+          {"params": params, "batch_stats": state.batch_stats}, inputs, batch["pose7"], mask, train=True,
+          rngs={"dropout": dropout_rng}, mutable=["batch_stats"])
+      loss, terms = model.loss(outputs, batch, mask, weight, t.mse_weight)
+      return loss, (terms, updates.get("batch_stats", state.batch_stats))
+
+    (loss, (terms, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    grad_norm = optax.global_norm(grads)  # Before clipping: what the explosion guard looks at.
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    exploded = (t.max_grad_norm > 0) & (grad_norm > t.max_grad_norm)
+    ok = finite & ~exploded  # A bad step leaves the state unchanged; the loop then stops.
+    keep_old = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+    new_state = TrainState(step=state.step + 1,
+                           params=keep_old(params, state.params),
+                           batch_stats=keep_old(batch_stats, state.batch_stats),
+                           opt_state=keep_old(opt_state, state.opt_state))
+    metrics = {"loss": loss, **terms, "grad_norm": grad_norm, "param_norm": optax.global_norm(params),
+               "modalities_kept": jnp.mean(jnp.sum(keep, -1).astype(jnp.float32)), "finite": finite,
+               "exploded": exploded}
+    return new_state, metrics
+
+  return train_step
+
+
+def jit_train_step(model, config, tx, state_sharding, batch_sharding) -> Callable:
+  """`make_train_step` jitted over the mesh: state in and out with `state_sharding`, batch split with
+  `batch_sharding`, rng and metrics replicated; the input state is donated."""
+  repl = sharding.replicated(batch_sharding.mesh)
+  return jax.jit(make_train_step(model, config, tx), in_shardings=(state_sharding, batch_sharding, repl),
+                 out_shardings=(state_sharding, repl), donate_argnums=0)
