@@ -33,7 +33,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import sys
 import time
 from typing import Any, Optional
@@ -165,17 +164,11 @@ def _manager(directory: str, keep: int, create: bool = True) -> ocp.CheckpointMa
 class Checkpoints:
   """The latest-k and best-1 checkpoint managers of one workdir (the trainer's view: it repairs the workdir).
 
-  Opening removes partial writes and quarantines incomplete steps (module docstring). `fault_kill_step`
-  (test hook, train.fault_kill_in_save_step) SIGKILLs this process while the checkpoint of that step is being
-  written: `fault_kill_phase` 'write' while orbax's files are in flight, 'manifest' after they are complete
-  but before the manifest.
+  Opening removes partial writes and quarantines incomplete steps (module docstring).
   """
 
-  def __init__(self, workdir: str, keep: int = 2, *, fault_kill_step: int = -1, fault_kill_phase: str = "write"):
+  def __init__(self, workdir: str, keep: int = 2):
     self.workdir = os.path.abspath(workdir)
-    self.fault_kill_step, self.fault_kill_phase = int(fault_kill_step), str(fault_kill_phase)
-    if self.fault_kill_phase not in ("write", "manifest"):
-      raise ValueError(f"fault_kill_phase: expected 'write' or 'manifest', got {fault_kill_phase!r}")
     self.dirs = {"latest": os.path.join(self.workdir, "checkpoints"), "best": os.path.join(self.workdir, "best")}
     if jax.process_index() == 0:
       for directory in self.dirs.values():
@@ -222,25 +215,11 @@ class Checkpoints:
     if stale:
       _barrier(f"superseded {which} {step}")
       mngr.reload()
-    mngr.save(step, args=self._args(model, opt, data, meta), force=True)
-    self._fault_hook(step, "write")  # orbax's writes are in flight here
+    mngr.save(step, args=self._args(model, opt, data, meta), force=True)  # orbax writes in the background
     mngr.wait_until_finished()
-    self._fault_hook(step, "manifest")  # files complete, manifest not yet written
     if jax.process_index() == 0:
       write_manifest(os.path.join(directory, str(step)))
     _barrier(f"manifest {which} {step}")
-
-  def _fault_hook(self, step: int, phase: str) -> None:
-    """Test hook: SIGKILL once per workdir (a marker file records it, so rerunning the same command with the
-    hook still set resumes instead of dying again)."""
-    if step != self.fault_kill_step or phase != self.fault_kill_phase or jax.process_index() != 0:
-      return
-    marker = os.path.join(self.workdir, f".fault-kill-in-save-{step}-{phase}")
-    if os.path.exists(marker):
-      return
-    with open(marker, "w") as fh:
-      fh.write("fired\n")
-    os.kill(os.getpid(), signal.SIGKILL)
 
   def save(self, step: int, model, opt, data: dict, meta: dict, *, best: bool = False) -> None:
     """Saves the latest checkpoint at `step` (and the best one when `best`); blocks until written and sealed
