@@ -1,6 +1,6 @@
 """Node pose: rotation matrix -> quaternion, the 7-value pose vector, and global <-> local transforms.
 
-Conventions (GDTM_FORMAT.md section 3): a node's stored `rotation` R is global->local, so a global point p
+Conventions (docs/DATA.md, "Poses and frames"): a node's stored `rotation` R is global->local, so a global point p
 is seen by the node at `p_local = R (p - T)`, with T the node position. The pose vector is
 `pose7 = [qx, qy, qz, qw, px, py, pz]`: the scalar-last quaternion of R itself, with the sign that scipy's
 `Rotation.from_matrix(R).as_quat()` gives (the reference feeds exactly that to its networks), and the

@@ -1,4 +1,4 @@
-"""GDTM on-disk format: a streaming reader and an exact writer of one split (see shared/GDTM_FORMAT.md).
+"""GDTM on-disk format: a streaming reader and an exact writer of one split (docs/DATA.md).
 
 A split is a directory `mocap.hdf5` + `node_N/{zed,realsense,respeaker,mmwave}.hdf5` (N = 1, 2, 3) whose
 top-level groups are 13-digit millisecond timestamps.
@@ -108,7 +108,7 @@ def _rotvec(rotation: np.ndarray) -> np.ndarray:
 
 
 def _mocap_object(obj_id: int, obj_type: str, position, rotation, timestamp_str: str) -> dict:
-  """One entry of the mocap JSON list with every field of GDTM_FORMAT.md section 2."""
+  """One entry of the mocap JSON list with every field of docs/DATA.md, "Mocap fields"."""
   p = np.asarray(position, np.float64).reshape(3)
   r = np.asarray(rotation, np.float64).reshape(9)
   normalized = (p - NORMALIZE_MIN) / (NORMALIZE_MAX - NORMALIZE_MIN)
@@ -146,7 +146,7 @@ def _check_image(image, where: str) -> np.ndarray:
 
 
 class SplitWriter:
-  """Writes one GDTM split exactly as GDTM's `convert`/`merge` scripts leave it (GDTM_FORMAT.md sections 1-2).
+  """Writes one GDTM split exactly as GDTM's `convert`/`merge` scripts leave it (docs/DATA.md, "Files and layout").
 
   All 13 files are opened once and kept open. Everything goes into a temporary sibling directory that is
   renamed to `split_dir` on a successful `close()`; if the `with` block raises, the temporary directory is
@@ -219,7 +219,7 @@ class SplitWriter:
       dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
       if gzip:
         dcpl.set_chunk(data.shape)  # One chunk per frame, as h5py's auto-chunking picks for these sizes.
-        dcpl.set_deflate(1)  # Level 1: ~1.6x faster than h5py's default 4 and same size on noisy heatmaps.
+        dcpl.set_deflate(1)  # Level 1: faster than h5py's default 4 and the same size on noisy heatmaps.
       props = (h5py.h5t.py_create(data.dtype), h5py.h5s.create_simple(data.shape), dcpl)
       self._dset_props[key] = props
     tid, space, dcpl = props
@@ -607,7 +607,7 @@ def _read_raw(f: h5py.File, path: str, ts: int, node: int, key: str):
 
 
 def _decode(modality: str, raw, where: str, audio_len: int, radar_hw: tuple) -> np.ndarray:
-  """Decodes one raw dataset value as FL's cacher does (GDTM_FORMAT.md section 4); returns a read-only array."""
+  """Decodes one raw dataset value as FL's cacher does (docs/DATA.md, "Preprocessing"); returns a read-only array."""
   a = np.asarray(raw)
   if modality in ("camera", "depth"):
     # JPEG bytes: 1-D uint8 (very old OpenCV gave (N, 1), so flatten a single column too).
@@ -640,7 +640,7 @@ def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: S
   """Yields one decoded `Frame` per mocap timestamp, in time order, streaming (one frame in memory).
 
   `split` is a split directory or the `SplitInfo` of `scan_split` (then its node_ids/modalities are used).
-  Semantics of FL's cacher (GDTM_FORMAT.md section 4): all timestamps of all files are visited in sorted
+  Semantics of FL's cacher (docs/DATA.md, "Preprocessing"): all timestamps of all files are visited in sorted
   order with one running buffer that node data overwrites (forward fill, never cleared); a frame is
   emitted at each mocap timestamp after that timestamp's node data is applied. Deviation: leading frames
   whose streams have not produced data yet are not dropped; those (modality, node) are unavailable.

@@ -599,7 +599,7 @@ class BatchIterator:
 
   Multi-process data parallelism: `batch_size` is the global batch; with `shard_count` > 1 each batch holds
   only rows [shard_index * b, (shard_index + 1) * b) of the global batch, b = batch_size / shard_count (the
-  rows this process's devices hold, flexloc_jax.sharding.process_shard), so only those frames are read. The
+  rows this process's devices hold, runtime/sharding.py process_shard), so only those frames are read. The
   global order, the padding and get_state/set_state do not depend on the shard: the processes of one job
   stay in step, and a run may resume with another process count.
   `keys`: read only these arrays of the split (default all).

@@ -14,7 +14,7 @@ it. Q is the white-acceleration (piecewise-constant) matrix, per axis std_acc^2 
 frame grid is 1 / 0.066^2 = 230 cm/s^2, our default; we use the real timestamps, so a gap in a view's
 frames widens the prediction instead of being ignored.
 
-Differences from the reference (GDTM_FORMAT.md section 6), on purpose: the filter restarts at every view
+Differences from the reference (docs/DATA.md, "Reference evaluation scripts"), on purpose: the filter restarts at every view
 (the reference runs one filter across the concatenated test sequence); the start is diffuse (x0 = 0 with
 `init_pos_var` / `init_vel_var`, so the first estimate is the first observation; the reference uses P0 = I or
 100 I, which pulls the first frames towards the origin); the filtered estimate is scored (batch_test.py

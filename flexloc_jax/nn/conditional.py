@@ -1,7 +1,7 @@
 """Pose-conditioned layers: CondConv (FlexLoc) and conditional normalisation (FlexLoc-light, CLN).
 
 Both are pure functions of (params, inputs, pose); nothing is stored between calls (the reference's CLN pops
-its scalars from a class-level queue, ARCHITECTURE_REFERENCE.md section 10.5; here they are passed in).
+its scalars from a class-level queue, docs/ARCHITECTURE.md, "CLN scalars"; here they are passed in).
 
   >>> hyper = CondConvHyperNet()                   # pose7 -> K kernels of S taps and K biases
   >>> params = hyper.init(key, pose)               # pose: (B, 7)
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -37,7 +38,7 @@ def cond_conv1d(x: jax.Array, kernels: jax.Array, biases: jax.Array) -> jax.Arra
   """Per-sample 1-channel 1D convolution with 'same' padding: each sample uses its own kernels.
 
   `out[b, k, t] = sum_u xpad[b, t + u] * kernels[b, k, u] + biases[b, k]`, exactly the reference's
-  `adaptive_conv` (ARCHITECTURE_REFERENCE.md section 4).
+  `adaptive_conv` (docs/ARCHITECTURE.md, "CondConv").
 
   Args:
     x: (B, D) one feature vector per sample.
@@ -49,6 +50,8 @@ def cond_conv1d(x: jax.Array, kernels: jax.Array, biases: jax.Array) -> jax.Arra
   if x.ndim != 2 or kernels.ndim != 3 or biases.ndim != 2:
     raise ValueError(f"cond_conv1d: expected x (B, D), kernels (B, K, S), biases (B, K); got "
                      f"{x.shape}, {kernels.shape}, {biases.shape}")
+  chex.assert_equal_shape_prefix((x, kernels, biases), 1)  # one set of kernels per sample
+  chex.assert_equal_shape_prefix((kernels, biases), 2)     # one bias per kernel
   return jax.vmap(_cond_conv1d_one)(x, kernels, biases)
 
 
@@ -64,6 +67,7 @@ class CondConvHyperNet(nn.Module):
 
   @nn.compact
   def __call__(self, pose: jax.Array):
+    chex.assert_axis_dimension(pose, -1, 7)  # (..., 7) pose7
     h = Linear(self.hidden[0], name="trunk_0")(pose)
     for i, width in enumerate(self.hidden[1:], start=1):
       h = Linear(width, name=f"trunk_{i}")(gelu(h))
@@ -85,6 +89,7 @@ class PoseExpand(nn.Module):
 
   @nn.compact
   def __call__(self, pose: jax.Array) -> jax.Array:
+    chex.assert_axis_dimension(pose, -1, 7)  # (..., 7) pose7
     h = gelu(Linear(self.hidden, name="fc_0")(pose))
     h = gelu(Linear(self.hidden, name="fc_1")(h))
     out = Linear(2 * self.num_layers, name="fc_out")(h)

@@ -1,6 +1,6 @@
 """Adapters, the Gaussian output head, and the Gaussian losses.
 
-Reference quirks fixed here (ARCHITECTURE_REFERENCE.md section 10.1): the reference head applies the same
+Reference quirks fixed here (docs/ARCHITECTURE.md, "Output head"): the reference head applies the same
 `linear1` twice and never uses `linear2`, and it skips the covariance head's first output (slice 3:6 of 6).
 Our head has two distinct hidden layers and a covariance head of exactly three outputs, all used.
 """
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -66,6 +67,7 @@ class GaussianHead(nn.Module):
 
   @nn.compact
   def __call__(self, x):
+    chex.assert_rank(x, 2)  # (B, D) pooled fused feature
     h = gelu(Linear(self.hidden, xavier=True, name="hidden_0")(x))
     h = gelu(Linear(self.hidden, xavier=True, name="hidden_1")(h))
     cov_logits = Linear(3, name="cov")(h) + cov_logit_offset(self.cov_init_std_cm, 2, 1)

@@ -74,8 +74,7 @@ def dropout_keep(key: jax.Array, rate: float, shape: tuple) -> jax.Array:
   Element e of the last axis takes 16 bits of threefry2x32(key, (i, 0)), where i counts the (row, e // 4)
   positions in row-major order: the hash's two 32-bit words give four 16-bit uniforms, kept where >=
   round(rate * 65536). `jax.random.bernoulli` (what `flax.linen.Dropout` draws) hashes once per element;
-  this hashes once per four, which on XLA's CPU backend makes the cpu-size condconv train step 1.04-1.10x
-  faster (bin/bench `cpu.dropout_impl`).
+  this hashes once per four, which makes the train step faster on XLA's CPU backend (docs/PERFORMANCE.md).
   The counter is laid out like the mask, so the draw partitions over a sharded batch like any elementwise op.
   """
   if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):

@@ -2,7 +2,7 @@
 
 A user's mistake (bad config value, missing or corrupt file, bad shape) raises ValueError / OSError
 somewhere below; the binaries print `error: <message>` on one line and exit 1 instead of a traceback.
-Set FLEXLOC_DEBUG=1 to see the traceback. A requested stop (SIGTERM/SIGINT, flexloc_jax.interrupt) prints
+Set FLEXLOC_DEBUG=1 to see the traceback. A requested stop (SIGTERM/SIGINT, runtime/interrupt.py) prints
 `interrupted: <what was saved>` and exits 0.
 """
 from __future__ import annotations
@@ -13,6 +13,8 @@ import sys
 
 from absl import app, flags
 
+from flexloc_jax.runtime import interrupt, malloc
+
 USER_ERRORS = (ValueError, OSError, FloatingPointError)  # OSError covers missing files, permissions, full disk
 
 
@@ -22,7 +24,6 @@ def _guard(main):
     from absl import logging as absl_logging
     if not os.environ.get("FLEXLOC_DEBUG"):
       absl_logging.set_verbosity(absl_logging.ERROR)
-    from flexloc_jax.runtime import interrupt
     try:
       return main(argv)
     except interrupt.Interrupted as e:  # SIGTERM/SIGINT: a clean, requested stop (what was saved is said).
@@ -59,8 +60,7 @@ def _parse_flags(argv):
 
 def run(main, required=()):
   """absl `app.run(main)` with `required` flags marked and user errors reported on one line."""
-  from flexloc_jax.runtime import malloc
-  malloc.tune()  # before the XLA runtime starts its threads: step buffers stay mapped (flexloc_jax/malloc.py)
+  malloc.tune()  # before the XLA runtime starts its threads: step buffers stay mapped (runtime/malloc.py)
   for name in required:
     flags.mark_flag_as_required(name)
   # jax logs an INFO line for every accelerator plugin it does not find; not news for a CPU user.

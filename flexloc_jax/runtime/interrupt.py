@@ -12,7 +12,7 @@ The second signal restores the default action (SIG_DFL) before re-raising the si
 process ends immediately even while blocked in native code, without any Python cleanup: orbax's temporary
 directory and the missing manifest keep a half-written checkpoint from being used (checkpointing.py).
 `Interrupted` is a KeyboardInterrupt: cleanup handlers (`except BaseException`, `finally`) run, `except
-Exception` does not swallow it; flexloc_jax.cli turns it into one line and exit status 0.
+Exception` does not swallow it; runtime/cli.py turns it into one line and exit status 0.
 """
 from __future__ import annotations
 

@@ -15,11 +15,11 @@ time in a 127 s run; with the settings below, 0.3 M faults and 4 s.
 - no trimming of the heap's free top (`M_TRIM_THRESHOLD` -1), so a freed step buffer is reused by the next
   step instead of being given back to the kernel and faulted in again.
 The cost: the process keeps its peak heap until it exits (a training process does anyway), and tiny programs
-on several threads contend for the one arena (README Performance: batch-1 inference). Two arenas are not a
+on several threads contend for the one arena (docs/PERFORMANCE.md: batch-1 inference). Two arenas are not a
 fix: XLA allocates the buffer on whichever pool thread runs the step, so reuse then depends on the arena that
 thread happened to get (measured: half, all or none of the faults back, process to process; bin/bench_malloc).
 
-bin/* call it at start (flexloc_jax.cli.run). A program that imports the library can call `tune()` itself
+bin/* call it at start (runtime/cli.py run). A program that imports the library can call `tune()` itself
 before its first jax computation. It does nothing off glibc, when `FLEXLOC_MALLOC=default`, or when
 `GLIBC_TUNABLES` already sets a `glibc.malloc` tunable (the user's own choice wins).
 """
