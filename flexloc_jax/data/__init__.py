@@ -1,4 +1,4 @@
-"""GDTM data: on-disk reader/writer (`gdtm`), synthetic simulator (`simulate`), cached input pipeline (`pipeline`).
+"""GDTM data: on-disk reader/writer (`gdtm`), cached input pipeline (`pipeline`), batch keys (`batch`), subsets of a split (`subsets`). The synthetic simulator is flexloc_jax/sim/.
 
 The batch contract between the pipeline and the model (host numpy; B batch, N nodes, M modalities):
   camera         uint8   (B, N, Hc, Wc, 3)  RGB, per-image min-max stretched to 0..255, resized to data.camera_hw
