@@ -1,17 +1,17 @@
-"""bin/bench's measurement helpers (flexloc_jax.bench). The benchmark prints figures; these tests only check
+"""bin/bench's measurement helpers (flexloc_jax.lab.bench). The benchmark prints figures; these tests only check
 that what it measures is what it says, never a speed."""
 import jax
 import numpy as np
 import pytest
 
 from flexloc_jax.lab import bench
-from flexloc_jax.train import trainer as train
+from flexloc_jax.train.steps import draw_modality_keep
 
 
 def test_full_keep_keys_keep_every_modality():
   keys = bench.full_keep_keys(4, 0.5, 3)
   for k in keys:  # the train step's own draw, from the same rng split
-    keep = train.draw_modality_keep(jax.random.split(k)[0], 1, 4, 0.5)
+    keep = draw_modality_keep(jax.random.split(k)[0], 1, 4, 0.5)
     assert bool(np.all(np.asarray(keep)))
 
 
@@ -25,7 +25,7 @@ def test_bench_runs_at_tiny_size():
   # Two sizes in one run, as --size=all does (the tiny size twice: the second pass is the second size's loop).
   seen = []
   out = bench.run(("tiny", "tiny"), peer=False, pipeline_check=False, variants=("early", "condconv"),
-                  on_partial=lambda o: seen.append(sorted(o)), tried=False)
+                  on_partial=lambda o: seen.append(sorted(o)))
   # The partial results after the peak and after each size, so a run that dies late keeps what it measured.
   assert seen == [["machine", "matmul_peak_flops"]] + [["machine", "matmul_peak_flops", "tiny"]] * 2
   t = out["tiny"]
@@ -64,8 +64,8 @@ def test_conv_impl_times_both_convolutions():
 
 
 @pytest.mark.slow
-def test_skip_convs_times_both_settings(monkeypatch):
-  """bench.skip_convs: condconv steps running and skipping the dropped conv encoders, at tiny size with the
+def test_skip_dropped_times_both_settings(monkeypatch):
+  """bench.skip_dropped: condconv steps running and skipping the dropped encoders, at tiny size with the
   SmallCNN (the config restored afterwards)."""
   from flexloc_jax import config as config_lib
   orig = config_lib.get_config
@@ -75,37 +75,18 @@ def test_skip_convs_times_both_settings(monkeypatch):
     c.model.image_backbone = "cnn"
     return c
   monkeypatch.setattr(config_lib, "get_config", cnn)
-  out = bench.skip_convs("tiny", steps=3)
+  out = bench.skip_dropped("tiny", steps=3)
   assert config_lib.get_config is cnn
   assert out["run_s"] > 0 and out["skip_s"] > 0
   assert out["run_over_skip"] == pytest.approx(out["run_s"] / out["skip_s"])
 
 
 @pytest.mark.slow  # two tiny compiles
-def test_resnet_conv_times_winograd_and_patch_grad():
+def test_resnet_conv_times_winograd_and_xla():
   """bench.resnet_conv at tiny size (ResNet-18 camera/depth backbones): both conv impls stepped in turn."""
   out = bench.resnet_conv("tiny", steps=3)
-  assert out["patch_grad_s"] > 0 and out["winograd_s"] > 0
-  assert out["patch_grad_over_winograd"] == pytest.approx(out["patch_grad_s"] / out["winograd_s"])
-
-
-@pytest.mark.slow  # two tiny compiles
-def test_dropout_impl_times_both_and_restores_ours():
-  """bench.dropout_impl: condconv steps with flax's Dropout and with ours; the modules use ours afterwards."""
-  from flexloc_jax.nn import backbones, layers, transformer
-  out = bench.dropout_impl("tiny", steps=3)
-  assert transformer.Dropout is layers.Dropout and backbones.Dropout is layers.Dropout
-  assert out["flax_s"] > 0 and out["ours_s"] > 0 and out["params_differ"]
-  assert out["flax_over_ours"] == pytest.approx(out["flax_s"] / out["ours_s"])
-
-
-@pytest.mark.slow  # two tiny compiles
-def test_batchnorm_variance_times_both_and_restores_ours():
-  from flexloc_jax.nn import backbones, layers
-  out = bench.batchnorm_variance("tiny", steps=3)
-  assert backbones.BatchNorm is layers.BatchNorm
-  assert out["two_pass_s"] > 0 and out["one_pass_s"] > 0
-  assert out["two_pass_over_one_pass"] == pytest.approx(out["two_pass_s"] / out["one_pass_s"])
+  assert out["xla_s"] > 0 and out["winograd_s"] > 0
+  assert out["xla_over_winograd"] == pytest.approx(out["xla_s"] / out["winograd_s"])
 
 
 def test_resnet18_conv_ops_times_the_three_convolutions():
@@ -162,14 +143,3 @@ print(bench._flops(compiled), bench._flops(compiled, mesh.size))
   assert res.returncode == 0, res.stderr[-2000:]
   one_device, total = (float(x) for x in res.stdout.split())
   assert total == 2 * 256 * 128 * 64 and one_device == total / 2
-
-
-@pytest.mark.slow  # ~100 s: four ResNet-18 gradient programs and two paper-size layer1 convolutions
-def test_alternatives_times_bf16_remat_and_layouts():
-  out = bench.alternatives(reps=1, shape=(2, 32, 48, 3), width=8)
-  b = out["bf16"]
-  assert b["resnet18_f32_s"] > 0 and b["resnet18_bf16_s"] > 0 and b["matmul_bf16_flops"] > 0
-  assert 0 < b["features_rel_err"] < 10  # a measurement (train-mode BatchNorm in bf16 is far off), not NaN
-  r = out["remat"]
-  assert {"remat_nothing_s", "remat_dots_s", "remat_nothing_over_plain", "plain_temp_mb"} <= set(r)
-  assert out["layout"]["nhwc_ms"] > 0 and out["layout"]["nchw_ms"] > 0

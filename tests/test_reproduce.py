@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from flexloc_jax import config as config_lib
+from flexloc_jax.data import subsets
 from flexloc_jax.lab import reproduce
-from flexloc_jax.train import trainer as train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -32,31 +32,31 @@ class _FakeSplit:
 def test_train_view_frames_selects_views_and_holds_out_the_last_frames():
   cfg = config_lib.get_config("none", "tiny")
   split = _FakeSplit()
-  trained, held = train.train_view_frames(cfg, split)
+  trained, held = subsets.train_view_frames(cfg, split)
   np.testing.assert_array_equal(trained, np.arange(11))   # Defaults: every row, none held out.
   assert len(held) == 0
-  assert train.restrict_train_split(cfg, split) is split
+  assert subsets.restrict_train_split(cfg, split) is split
   cfg.data.train_views = ("train00",)
   cfg.data.train_fraction = 0.5
-  trained, held = train.train_view_frames(cfg, split)
+  trained, held = subsets.train_view_frames(cfg, split)
   # View 0 rows 0 2 4 6 7 9; in time order 9 7 6 4 2 0: the first half (earliest) trained on.
   np.testing.assert_array_equal(trained, [6, 7, 9])
   np.testing.assert_array_equal(held, [0, 2, 4])
   cfg.data.train_views = (2, 1)
   cfg.pretrain.enabled = False
   cfg.data.train_fraction = 1.0
-  trained, held = train.train_view_frames(cfg, split)
+  trained, held = subsets.train_view_frames(cfg, split)
   np.testing.assert_array_equal(trained, [1, 3, 5, 8, 10])
-  sub = train.restrict_train_split(cfg, split)
-  assert isinstance(sub, train.SubsetSplit) and len(sub) == 5
+  sub = subsets.restrict_train_split(cfg, split)
+  assert isinstance(sub, subsets.SubsetSplit) and len(sub) == 5
   np.testing.assert_array_equal(sub.arrays["view"], [1, 2, 1, 1, 2])
   assert sub.view_names == split.view_names
   cfg.pretrain.enabled = True  # pretrain.view 0 is not trained on
   with pytest.raises(ValueError, match="pretrain.view 0 is not among"):
-    train.train_view_frames(cfg, split)
+    subsets.train_view_frames(cfg, split)
   cfg.data.train_views = ("train09",)
   with pytest.raises(ValueError, match="'train09' is not a train view"):
-    train.train_view_frames(cfg, split)
+    subsets.train_view_frames(cfg, split)
 
 
 def test_plan_quick_full_overrides_and_commands(tmp_path):
@@ -139,8 +139,10 @@ def _check_report_matches_runs(out, names):
     for sub, value in ev["modality_subsets"].items():
       assert agg["subsets"][sub]["mean"] == pytest.approx(value["estimators"][ev["headline"]]["view_average_cm"]["mean"])
   for section in ("## Headline", "## Table I analogue", "## CDF of all methods", "## Overhead against early fusion",
-                  "## Modality-dropout ablation", "## Pretraining ablation", "## Motivation study", "## Runs"):
+                  "## Modality-dropout ablation", "## Pretraining ablation", "## Findings", "## Motivation study",
+                  "## Runs"):
     assert section in text
+  assert "`docs/FINDINGS.md`" in text
   assert re.search(r"Report written from commit `[0-9a-f]{40}`", text)
   assert "bin/reproduce --size=tiny --seeds=1" in text and "Wall time of that invocation" in text
   assert os.path.getsize(os.path.join(out, "cdf.png")) > 1000

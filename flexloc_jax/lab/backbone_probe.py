@@ -1,14 +1,14 @@
 """Does an image backbone learn the car's position? A single-modality, single-view probe (issue 6).
 
-  python -m flexloc_jax.backbone_probe [--backbone=cnn|vit|resnet18] [--modality=camera] [--view=0]
-                                       [--steps=200] [--size=cpu] [--data_root=data/synthetic-cpu]
+  python -m flexloc_jax.lab.backbone_probe [--backbone=cnn|vit|resnet18] [--modality=camera] [--view=0]
+                                           [--steps=200] [--size=cpu] [--data_root=data/synthetic-cpu]
 
-Trains the unconditioned model on one modality of one training view (the pretraining stage's recipe:
-train._fit, no modality dropout) and prints one JSON line with the training distance every `log_every` steps,
-against two references computed on the same frames: the constant prediction (the frames' mean position) and,
-for the camera, a quadratic least-squares fit of the red pixels' centroid in node 1's image (how much the
-image itself says about the car's position). A backbone that stays at the constant prediction has not found the
-car. This is how the cpu size's SmallCNN was chosen over the patch ViT.
+Trains the unconditioned model on one modality of one training view (the pretraining stage's recipe,
+train/pretrain.py's `_fit`, with no modality dropout) and prints one JSON line with the training distance
+every `log_every` steps, against two references computed on the same frames: the constant prediction (the
+frames' mean position) and, for the camera, a quadratic least-squares fit of the red pixels' centroid in node
+1's image (how much the image itself says about the car's position). A backbone that stays at the constant
+prediction has not found the car. This is how the cpu size's SmallCNN was chosen over the patch ViT.
 """
 from __future__ import annotations
 
@@ -43,10 +43,34 @@ def red_centroid_fit(camera: np.ndarray, target: np.ndarray) -> float:
   return float(np.linalg.norm(x @ coef - target[ok], axis=1).mean())
 
 
+def fit_curve(cfg, split, steps: int, seed: int = 0) -> dict:
+  """The pretraining stage's loop (`pretrain._fit`: the setup chain, shuffled batches, no checkpoints) on the
+  default mesh; {step: training distance (cm)} every `train.log_every` steps and at the last."""
+  import jax
+  from flexloc_jax.data import pipeline
+  from flexloc_jax.data.batch import host_inputs
+  from flexloc_jax.runtime import sharding
+  from flexloc_jax.runtime.log import log
+  from flexloc_jax.train import setup
+  run = setup.create(cfg, sharding.make_mesh(cfg), seed)
+  b = cfg.train.batch_size
+  it = pipeline.BatchIterator(split, b, shuffle=True, seed=seed)
+  base = jax.random.key(seed)
+  state, curve = run.state, {}
+  for i in range(steps):
+    batch = sharding.shard_batch(host_inputs(next(it)), run.batch_sharding, b)
+    state, metrics = run.train_step(state, batch, jax.random.fold_in(base, i))
+    if (i + 1) % max(1, cfg.train.log_every) == 0 or i + 1 == steps:
+      curve[i + 1] = float(jax.device_get(metrics["dist_cm"]))
+      log(f"probe step {i + 1}/{steps} dist {curve[i + 1]:.1f} cm")
+  return curve
+
+
 def main(argv):
   del argv
   from flexloc_jax import config as config_lib
-  from flexloc_jax.train import trainer as train
+  from flexloc_jax.data.subsets import SubsetSplit
+  from flexloc_jax.train import trainer
   cfg = config_lib.get_config("none", FLAGS.size)
   if FLAGS.data_root:
     cfg.data.root = FLAGS.data_root
@@ -55,8 +79,8 @@ def main(argv):
   cfg.train.learning_rate = FLAGS.learning_rate
   cfg.train.modality_keep_prob = 1.0
   cfg.train.log_every = 25
-  root = train.resolve_data_root(cfg)
-  split = train.open_splits(cfg, root, ("train",))["train"]
+  root = trainer.resolve_data_root(cfg)
+  split = trainer.open_splits(cfg, root, ("train",))["train"]
   idx = np.nonzero(split.arrays["view"][:] == FLAGS.view)[0]
   if not len(idx):
     raise SystemExit(f"error: --view={FLAGS.view}: the train split has no such view")
@@ -65,15 +89,7 @@ def main(argv):
          "constant_prediction_cm": float(np.linalg.norm(target - target.mean(0), axis=1).mean())}
   if FLAGS.modality == "camera":
     out["red_centroid_fit_cm"] = red_centroid_fit(np.asarray(split.arrays["camera"][idx])[:, 0], target)
-  curve = []
-  log = train.log
-  train.log = lambda msg: (curve.append(msg), log(msg))
-  try:
-    train._fit(cfg, train.SubsetSplit(split, idx), FLAGS.steps, seed=0, label="probe")
-  finally:
-    train.log = log
-  out["train_dist_cm"] = {int(m.split()[1].split("/")[0]): float(m.split(" dist ")[1].split()[0])
-                          for m in curve if m.startswith("probe step")}
+  out["train_dist_cm"] = fit_curve(cfg, SubsetSplit(split, idx), FLAGS.steps, seed=0)
   print(json.dumps(out))
 
 

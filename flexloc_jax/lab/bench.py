@@ -23,18 +23,22 @@ Everything is measured in one run on this machine, and every ratio is measured s
   S.profile                  time breakdown (fwd + bwd of each part alone at the step's shapes): backbone per
                              modality, adapters + hypernetworks, fusion, head + loss, optimizer update
   S.conv_under_cond          fwd + bwd of the size's image backbone on the step's camera images, plain and
-                             inside `lax.cond` (why convolutional encoders are not skipped: ModelSpec.skips)
+                             inside `lax.cond` (why an encoder with XLA's convolutions is not skipped:
+                             models.convs_skippable)
   S.conv_impl                (SmallCNN sizes) the camera backbone's fwd + bwd with XLA's convolution and with
                              `patch_conv` (model.cnn_conv), same weights, interleaved
-  S.skip_convs               condconv step time running dropped conv encoders (SmallCNN, ResNet) against
-                             skipping them (model.skip_dropped_convs), same dropout draws, stepped in turn
+  S.skip_dropped             condconv step time running every dropped modality's encoder (`model.skip_dropped`
+                             False) against skipping them (True, the default), same dropout draws, stepped in
+                             turn
+  S.resnet_conv              (ResNet sizes) condconv step time with model.resnet_conv=xla (XLA's convolutions;
+                             dropped conv encoders then run, `convs_skippable`) against the default
+                             (winograd, dropped conv encoders skipped), stepped in turn
   pipeline.batches_per_s     BatchIterator (cpu dataset, train split) against train_consumes_batches_per_s
   peak_rss_mb                peak resident memory of this process (it ran all the train steps above)
   peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours (batch sharded
                              over the host devices, as the train step) / torch 2.13 CPU, when torch is
-                             installed (`pip install -e '.[torch]'`); also unsharded (`..._one_device`),
-                             with the former default convolutions (`..._patch_grad`: conv_patch_grad for
-                             every conv) and with XLA's own (`..._xla_filter_grad`)
+                             installed (`pip install -e '.[torch]'`); also unsharded (`..._one_device`)
+                             and with XLA's own convolutions (`..._xla_filter_grad`: `conv='xla'`)
   peer.conv_ops              XLA's forward, input-gradient and filter-gradient convolution of each ResNet-18
                              layer alone: ms and achieved GFLOP/s (against matmul_peak_flops); `dk_patches`
                              is the filter gradient as `conv_patch_grad` computes it (a matmul)
@@ -42,17 +46,11 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              conv_patch_grad and by Winograd tiles 2 and 4, batches 4 and 12: the fastest
                              tile against winograd_tile's pick
   peer.max_pool              the stem's max pool fwd + bwd, flax's (select_and_scatter) against ours
-  alternatives               tried on the paper ResNet-18 fwd + bwd and not adopted: bf16 against f32 (and
-                             the matmul rate in each), jax.checkpoint (time and XLA temp memory), NCHW
-                             against NHWC for XLA's convolution (`alternatives`' docstring)
-  S.resnet_conv              (ResNet sizes) condconv step time with model.resnet_conv=xla_patch_grad (dropped
-                             conv encoders run) against the default (winograd, skipped), stepped in turn
 
 A benchmark prints figures; nothing here passes or fails. Medians resist the other jobs of a shared machine.
 """
 from __future__ import annotations
 
-import contextlib
 import functools
 import json
 import os
@@ -69,12 +67,16 @@ from jax.sharding import AxisType
 
 from flexloc_jax import config as config_lib
 from flexloc_jax import models
+from flexloc_jax.data.batch import host_inputs
+from flexloc_jax.eval.predict import jit_eval_step
+from flexloc_jax.lab.scaling import _random_batch
+from flexloc_jax.models import encoders
+from flexloc_jax.nn.convs import WINOGRAD_TILES, conv_patch_grad, max_pool, patch_conv, winograd_conv, winograd_tile
 from flexloc_jax.runtime import sharding
-from flexloc_jax.train import trainer as train
-from flexloc_jax.nn.backbones import (WINOGRAD_TILES, conv_patch_grad, max_pool, patch_conv, winograd_conv,
-                                      winograd_tile)
+from flexloc_jax.train import setup, trainer
+from flexloc_jax.train.steps import draw_modality_keep
 
-VARIANTS = {"early": "none", "condconv": "condconv", "cln": "cln", "late": "late"}
+VARIANTS = {"early": "none", "condconv": "condconv", "cln": "cln", "late": "late"}  # bench name -> config variant
 BATCH = {"tiny": 4, "cpu": 32, "paper": 4}  # train batch per size (paper: a small batch on a CPU)
 STEPS = {"tiny": 2, "cpu": 20, "paper": 8}  # timed steps per variant (interleaved)
 COMPILE_CHECK_STEPS = {"tiny": 5, "cpu": 100, "paper": 10}  # steps over which compilations are counted
@@ -116,7 +118,7 @@ def full_keep_keys(num_modalities: int, keep_prob: float, count: int, base: int 
   """`count` step rngs whose per-batch modality-dropout draw keeps every modality (found on the host with
   the train step's own `draw_modality_keep`)."""
   keys, i = [], base
-  draw = jax.jit(lambda k: train.draw_modality_keep(jax.random.split(k)[0], 1, num_modalities, keep_prob))
+  draw = jax.jit(lambda k: draw_modality_keep(jax.random.split(k)[0], 1, num_modalities, keep_prob))
   while len(keys) < count:
     k = jax.random.fold_in(jax.random.key(0), i)
     if bool(np.all(np.asarray(draw(k)))):
@@ -126,7 +128,8 @@ def full_keep_keys(num_modalities: int, keep_prob: float, count: int, base: int 
 
 
 class _Variant:
-  """One variant's state, compiled step and batch, on the default mesh."""
+  """One variant's state, compiled step and batch, on the default mesh (the trainer's setup chain,
+  `setup.create`)."""
 
   def __init__(self, name: str, size: str, batch_size: int, model_overrides: dict | None = None):
     cfg = config_lib.get_config(VARIANTS[name], size)
@@ -135,16 +138,10 @@ class _Variant:
     cfg.train.batch_size = cfg.train.eval_batch_size = batch_size
     self.name, self.cfg, self.batch_size = name, cfg, batch_size
     self.mesh = sharding.make_mesh(cfg)
-    self.model = models.build_model(cfg)
-    variables = models.init_variables(self.model, jax.random.key(0), cfg)
-    self.tx = train.make_optimizer(cfg, variables["params"], self.model.spec)
-    state = train.TrainState(jnp.int32(0), variables["params"], variables.get("batch_stats", {}),
-                             self.tx.init(variables["params"]))
-    self.state_sh = sharding.state_shardings(state, self.mesh, cfg)
-    self.state = sharding.put_global(state, self.state_sh)
-    self.batch_sh = sharding.batch_sharding(self.mesh)
-    self.step_fn = train.jit_train_step(self.model, cfg, self.tx, self.state_sh, self.batch_sh)
-    self.host_batch = train.host_inputs(sharding._random_batch(cfg, batch_size))
+    run = setup.create(cfg, self.mesh, seed=0)
+    self.model, self.tx, self.state = run.model, run.tx, run.state
+    self.batch_sh, self.step_fn = run.batch_sharding, run.train_step
+    self.host_batch = host_inputs(_random_batch(cfg, batch_size))
     self.batch = sharding.shard_batch(self.host_batch, self.batch_sh, batch_size)
     t0 = time.perf_counter()
     self.compiled = self.step_fn.lower(self.state, self.batch, jax.random.key(0)).compile()
@@ -229,13 +226,15 @@ def bench_train(size: str, peak: float, steps: int, names=tuple(VARIANTS)) -> di
 
 
 def _infer_times(model, cfg, variables, reps: int) -> dict:
-  """Median eval-forward time of `model` at batch 1 (ms) and its throughput at batch 64 (samples/s)."""
+  """Median eval-step time of `model` with every modality kept, at batch 1 (ms), and its throughput at
+  batch 64 (samples/s)."""
   out = {}
-  eval_fn = train.make_eval_step(model)
+  eval_step = jit_eval_step(model)
+  keep = jnp.ones(len(model.spec.modalities), bool)
   for rows in (1, 64):
-    batch = {k: jnp.asarray(a) for k, a in train.host_inputs(sharding._random_batch(cfg, rows)).items()}
-    f = jax.jit(eval_fn).lower(variables, batch).compile()
-    med = _time(f, variables, batch, reps=reps if rows == 64 else 4 * reps)
+    batch = {k: jnp.asarray(a) for k, a in host_inputs(_random_batch(cfg, rows)).items()}
+    f = eval_step.lower(variables, batch, keep).compile()
+    med = _time(f, variables, batch, keep, reps=reps if rows == 64 else 4 * reps)
     if rows == 1:
       out["batch1_ms"] = 1000 * med
     else:
@@ -262,12 +261,11 @@ def bench_infer_fresh(size: str, reps: int, timeout_s: float = 1800) -> dict:
   """`S.infer`: condconv eval-forward latency at batch 1 and throughput at batch 64, measured in a new process
   that compiles nothing but the eval step (what an inference or evaluation process is). It inherits this
   process's environment: XLA_FLAGS (host devices) and the malloc setting (`malloc.tune()`, FLEXLOC_MALLOC).
-  In the bench process itself, after the train steps, batch 1 measured 2-3x slower (`S.infer_in_bench_process`
-  holds that figure)."""
+  The same measured in the bench process itself, after its train steps, is `S.infer_in_bench_process`."""
   import subprocess
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  code = ("from flexloc_jax import malloc; malloc.tune()\n"
-          f"from flexloc_jax import bench; bench._infer_child({size!r}, {int(reps)})")
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
+  code = ("from flexloc_jax.runtime import malloc; malloc.tune()\n"
+          f"from flexloc_jax.lab import bench; bench._infer_child({size!r}, {int(reps)})")
   env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
   res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=timeout_s)
   lines = res.stdout.strip().splitlines()
@@ -320,7 +318,7 @@ def profile(v: _Variant, reps: int) -> dict:
     class Part(nn.Module):
       @nn.compact
       def __call__(self, x, avail):
-        return models.encode_features(spec, modality, x, avail, train=True)
+        return encoders.encode_features(spec, modality, x, avail, train=True)
 
     bb = f"{modality}_backbone"
     variables = {"params": {bb: params[bb]}}
@@ -392,7 +390,7 @@ def conv_under_cond(v: _Variant, reps: int, images: int | None = None) -> dict:
   cfg, spec = v.cfg, v.model.spec
   images = BATCH[cfg.size] * cfg.data.num_nodes if images is None else images
   x = jnp.ones((images, *cfg.data.camera_hw, 3), jnp.float32)
-  mdl = models.make_backbone(spec, "camera")
+  mdl = encoders.make_backbone(spec, "camera")
   variables = jax.jit(lambda k: mdl.init(k, x, train=False))(jax.random.key(0))
 
   def loss(p, x):
@@ -418,7 +416,7 @@ def conv_impl(v: _Variant, reps: int) -> dict:
   x = jax.random.uniform(jax.random.key(1), (b * n, *cfg.data.camera_hw, 3), jnp.float32)
   fns, variables = {}, None
   for impl in ("xla", "patches"):
-    mdl = models.make_backbone(dataclasses.replace(spec, cnn_conv=impl), "camera")
+    mdl = encoders.make_backbone(dataclasses.replace(spec, cnn_conv=impl), "camera")
     if variables is None:
       variables = jax.jit(lambda k: mdl.init(k, x, train=False))(jax.random.key(0))
 
@@ -447,68 +445,22 @@ def _step_in_turn(variants: dict, steps: int) -> dict:
   return times
 
 
-def skip_convs(size: str, steps: int = 24) -> dict:
-  """condconv train steps with and without skipping dropped convolutional encoders (`model.skip_dropped_convs`),
-  stepped in turn on the same dropout draws; mean step time over all but the first two steps of each."""
-  variants = {skip: _Variant("condconv", size, BATCH[size], {"skip_dropped_convs": skip}) for skip in (False, True)}
+def skip_dropped(size: str, steps: int = 24) -> dict:
+  """condconv train steps running every dropped modality's encoder (`model.skip_dropped=False`) and skipping
+  them (the default), stepped in turn on the same dropout draws; mean step time over all but the first two
+  steps of each. Which encoders the default skips follows from the conv impls (`models.convs_skippable`), so
+  this is the only switch that runs and skips the same programs."""
+  variants = {skip: _Variant("condconv", size, BATCH[size], {"skip_dropped": skip}) for skip in (False, True)}
   times = _step_in_turn(variants, steps)
   mean = {skip: float(np.mean(t[2:])) for skip, t in times.items()}
   return {"steps": steps, "run_s": mean[False], "skip_s": mean[True], "run_over_skip": mean[False] / mean[True]}
 
 
-@contextlib.contextmanager
-def _names_pointing_at(modules, name: str, value):
-  """Within the block, `module.<name>` is `value` in each of `modules` (restored after): a variant traced
-  there builds its layers from `value` (measurement only; the library has no such switch)."""
-  saved = [getattr(m, name) for m in modules]
-  try:
-    for m in modules:
-      setattr(m, name, value)
-    yield
-  finally:
-    for m, old in zip(modules, saved):
-      setattr(m, name, old)
-
-
-def dropout_impl(size: str, steps: int = 24) -> dict:
-  """condconv train steps with the transformers' dropout as `flexloc_jax.nn.layers.Dropout` (one threefry
-  hash per four elements, the default) and as `flax.linen.Dropout` (one per element), stepped in turn on the
-  same modality-dropout draws; median step time of each. The flax variant is built with the modules'
-  `Dropout` name pointing at flax's while its step is traced."""
-  import flax.linen as flax_nn
-  from flexloc_jax.nn import backbones, transformer
-  with _names_pointing_at((transformer, backbones), "Dropout", flax_nn.Dropout):
-    variants = {"flax": _Variant("condconv", size, BATCH[size])}
-  variants["ours"] = _Variant("condconv", size, BATCH[size])
-  times = _step_in_turn(variants, steps)
-  med = {k: float(np.median(t[2:])) for k, t in times.items()}
-  # The same steps from the same init: only the dropout masks differ, so the parameters must (a check that
-  # the two programs are the two implementations).
-  differ = any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
-               zip(jax.tree.leaves(variants["flax"].state.params), jax.tree.leaves(variants["ours"].state.params)))
-  return {"steps": steps, "flax_s": med["flax"], "ours_s": med["ours"], "flax_over_ours": med["flax"] / med["ours"],
-          "params_differ": bool(differ)}
-
-
-def batchnorm_variance(size: str, steps: int = 24) -> dict:
-  """condconv train steps with BatchNorm's one-pass batch variance (the default) and the two-pass one
-  (`fast_variance=False`), stepped in turn on the same draws; median step time of each. The two-pass variant
-  is built with the backbones' `BatchNorm` name pointing at a two-pass partial while its step is traced."""
-  from flexloc_jax.nn import backbones, layers
-  with _names_pointing_at((backbones,), "BatchNorm", functools.partial(layers.BatchNorm, fast_variance=False)):
-    variants = {"two_pass": _Variant("condconv", size, BATCH[size])}
-  variants["one_pass"] = _Variant("condconv", size, BATCH[size])
-  times = _step_in_turn(variants, steps)
-  med = {k: float(np.median(t[2:])) for k, t in times.items()}
-  return {"steps": steps, "two_pass_s": med["two_pass"], "one_pass_s": med["one_pass"],
-          "two_pass_over_one_pass": med["two_pass"] / med["one_pass"]}
-
-
 def bench_pipeline(consumes_batches_per_s: float, batches: int = 30) -> dict:
   """Batches/s of the training BatchIterator over the cpu dataset (built or simulated if missing)."""
   cfg = config_lib.get_config("condconv", "cpu")
-  root = train.resolve_data_root(cfg)
-  split = train.open_splits(cfg, root, ("train",))["train"]
+  root = trainer.resolve_data_root(cfg)
+  split = trainer.open_splits(cfg, root, ("train",))["train"]
   from flexloc_jax.data import pipeline
   it = pipeline.BatchIterator(split, cfg.train.batch_size, shuffle=True, seed=0)
   next(it)
@@ -620,11 +572,10 @@ def max_pool_grad(mesh, reps: int = 7, shape=(4, 135, 240, 64)) -> dict:
 
 def resnet_conv(size: str, steps: int = 8) -> dict:
   """condconv train steps with the ResNets' default convolutions (`model.resnet_conv=winograd`, dropped conv
-  encoders skipped) and the former default (`xla_patch_grad`, dropped conv encoders run), stepped in turn on
-  the same dropout draws; median step time of each over all but the first two steps. The config must be
-  the default one (asserted)."""
-  variants = {"xla_patch_grad": _Variant("condconv", size, BATCH[size],
-                                         {"resnet_conv": "xla_patch_grad", "skip_dropped_convs": False}),
+  encoders skipped) and XLA's (`xla`, dropped conv encoders run: `models.convs_skippable`), stepped in turn on
+  the same dropout draws; median step time of each over all but the first two steps. The config must be the
+  default one (asserted)."""
+  variants = {"xla": _Variant("condconv", size, BATCH[size], {"resnet_conv": "xla"}),
               "winograd": _Variant("condconv", size, BATCH[size])}
   spec = variants["winograd"].model.spec
   if (spec.resnet_conv, spec.skip_dropped_convs) != ("winograd", True):
@@ -632,83 +583,13 @@ def resnet_conv(size: str, steps: int = 8) -> dict:
                      f"got {spec.resnet_conv!r}, {spec.skip_dropped_convs}")
   times = _step_in_turn(variants, steps)
   med = {k: float(np.median(t[2:])) for k, t in times.items()}
-  return {"steps": steps, "patch_grad_s": med["xla_patch_grad"], "winograd_s": med["winograd"],
-          "patch_grad_over_winograd": med["xla_patch_grad"] / med["winograd"]}
+  return {"steps": steps, "xla_s": med["xla"], "winograd_s": med["winograd"],
+          "xla_over_winograd": med["xla"] / med["winograd"]}
 
 
 def _auto_mesh():
   """A `data` mesh over every device with an Auto axis, as `sharding.make_mesh` builds by default."""
   return jax.make_mesh((len(jax.devices()),), ("data",), axis_types=(AxisType.Auto,))
-
-
-def _matmul_rate(dtype, n: int = 2048, reps: int = 10) -> float:
-  a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32).astype(dtype)
-  f = jax.jit(lambda x, y: x @ y)
-  return 2.0 * n ** 3 / (_time(f, a, a, reps=reps))
-
-
-def alternatives(reps: int = 3, shape=(4, 270, 480, 3), width: int = 64) -> dict:
-  """What was tried on the dominant backbone and not adopted, measured: the paper-size ResNet-18 fwd + bwd
-  (train-mode BatchNorm, loss = sum of squared features, the batch sharded over the default mesh), median s
-  of `reps` calls in turn.
-
-  `bf16`: parameters and images in bfloat16 against float32 (and the dense matmul's rate in each; this CPU
-  has no bf16 arithmetic, so XLA converts), with the features' relative error against float32.
-  `remat`: the forward under `jax.checkpoint`, recomputed in the backward (nothing saved, or only the matmul
-  outputs: `dots_saveable`), with XLA's temp buffer size of each compiled program (what remat trades for).
-  `layout`: XLA's own convolution fwd + bwd of ResNet-18's layer1 3x3 conv on NHWC (ours) against NCHW
-  (torch's) operands."""
-  from flexloc_jax.nn.backbones import ResNet18
-  mesh = _auto_mesh()
-  batch_sh, rep = sharding.batch_sharding(mesh), sharding.replicated(mesh)
-  module = ResNet18(width)
-  x = np.random.default_rng(0).random(shape, np.float32)
-  variables = jax.jit(lambda k: module.init(k, jnp.asarray(x[:1]), train=False))(jax.random.key(0))
-
-  def features(p, x):
-    y, _ = module.apply({**variables, "params": p}, x, train=True, mutable=["batch_stats"])
-    return y
-
-  def grad_of(fwd):
-    return jax.jit(jax.grad(lambda p, x: jnp.sum(fwd(p, x).astype(jnp.float32) ** 2)))
-
-  p32, x32 = jax.device_put(variables["params"], rep), jax.device_put(x, batch_sh)
-  p16 = jax.tree.map(lambda a: a.astype(jnp.bfloat16), p32)
-  x16 = x32.astype(jnp.bfloat16)
-  runs = {"f32": (grad_of(features), (p32, x32)), "bf16": (grad_of(features), (p16, x16))}
-  policies = {"remat_nothing": jax.checkpoint_policies.nothing_saveable,
-              "remat_dots": jax.checkpoint_policies.dots_saveable}
-  runs.update({k: (grad_of(jax.checkpoint(features, policy=pol)), (p32, x32)) for k, pol in policies.items()})
-  compiled = {k: (f.lower(*a).compile(), a) for k, (f, a) in runs.items()}  # timed as compiled: one compile each
-  temp_mb = {}
-  for k, (c, _) in compiled.items():
-    mem = c.memory_analysis()
-    temp_mb[k] = getattr(mem, "temp_size_in_bytes", 0) / 2 ** 20 if mem is not None else None
-  med = _median_s_in_turn(compiled, reps)
-  y32 = np.asarray(jax.jit(features)(p32, x32), np.float64)
-  y16 = np.asarray(jax.jit(features)(p16, x16).astype(jnp.float32), np.float64)
-  out = {"bf16": {"matmul_f32_flops": _matmul_rate(jnp.float32), "matmul_bf16_flops": _matmul_rate(jnp.bfloat16),
-                  "resnet18_f32_s": med["f32"], "resnet18_bf16_s": med["bf16"], "bf16_over_f32": med["bf16"] / med["f32"],
-                  "features_rel_err": float(np.linalg.norm(y16 - y32) / np.linalg.norm(y32))},
-         "remat": {"plain_s": med["f32"], "plain_temp_mb": temp_mb["f32"],
-                   **{f"{k}_s": med[k] for k in policies}, **{f"{k}_temp_mb": temp_mb[k] for k in policies},
-                   **{f"{k}_over_plain": med[k] / med["f32"] for k in policies}}}
-  # Layout: layer1's 3x3 conv (the first RESNET18_CONVS entry with a 3x3 stride-1 kernel), XLA's convolution.
-  name, h, w, c, o, k, s = next(cv for cv in RESNET18_CONVS if cv[5:] == (3, 1))
-  rng = np.random.default_rng(0)
-  xn = rng.standard_normal((shape[0], h, w, c), np.float32)
-  kern = jax.device_put(rng.standard_normal((3, 3, c, o), np.float32) * 0.05, rep)
-  dims = {"nhwc": ("NHWC", "HWIO", "NHWC"), "nchw": ("NCHW", "HWIO", "NCHW")}
-  xs = {"nhwc": jax.device_put(xn, batch_sh), "nchw": jax.device_put(xn.transpose(0, 3, 1, 2), batch_sh)}
-  convs = {}
-  for lay, dn in dims.items():
-    conv = lambda x, kern, dn=dn: jax.lax.conv_general_dilated(x, kern, (1, 1), ((1, 1), (1, 1)), dimension_numbers=dn)
-    convs[lay] = (jax.jit(jax.grad(lambda x, kern, conv=conv: jnp.sum(conv(x, kern) ** 2), argnums=(0, 1))),
-                  (xs[lay], kern))
-  sec = _median_s_in_turn(convs, max(reps, 5))
-  out["layout"] = {"conv": name, "nhwc_ms": 1e3 * sec["nhwc"], "nchw_ms": 1e3 * sec["nchw"],
-                   "nchw_over_nhwc": sec["nchw"] / sec["nhwc"]}
-  return out
 
 
 def bench_peer(reps: int = 5) -> dict:
@@ -717,8 +598,8 @@ def bench_peer(reps: int = 5) -> dict:
 
   `resnet18_ours_over_torch` runs ours as the train step does, the batch sharded over the default mesh (one
   XLA host device per core); `..._one_device` is the same program unsharded, on the first device;
-  `..._xla_filter_grad` is the sharded one with XLA's own filter-gradient convolutions (`conv='xla'`, what
-  ResNet18 ran before `conv_patch_grad`)."""
+  `..._xla_filter_grad` is the sharded one with XLA's own convolutions, filter gradients included
+  (`conv='xla'`)."""
   try:
     import torch
   except ImportError:
@@ -738,7 +619,6 @@ def bench_peer(reps: int = 5) -> dict:
   sharded = (jax.device_put(variables["params"], sharding.replicated(mesh)),
              jax.device_put(x, sharding.batch_sharding(mesh)))
   runs = {"sharded": (ours, sharded), "one_device": (ours, (variables["params"], jnp.asarray(x))),
-          "patch_grad": (grad_fn(ResNet18(64, conv="xla_patch_grad")), sharded),
           "xla_filter_grad": (grad_fn(ResNet18(64, conv="xla")), sharded)}
   for f, a in runs.values():
     _block(f(*a))
@@ -759,11 +639,10 @@ def bench_peer(reps: int = 5) -> dict:
     t0 = time.perf_counter()
     torch_step()
     times["torch"].append(time.perf_counter() - t0)
-  o, o1, op, ox, t = (float(np.median(times[k])) for k in ("sharded", "one_device", "patch_grad",
-                                                            "xla_filter_grad", "torch"))
+  o, o1, ox, t = (float(np.median(times[k])) for k in ("sharded", "one_device", "xla_filter_grad", "torch"))
   return {"resnet18_ours_over_torch": o / t, "resnet18_ours_over_torch_one_device": o1 / t,
-          "resnet18_ours_over_torch_patch_grad": op / t, "resnet18_ours_over_torch_xla_filter_grad": ox / t,
-          "ours_s": o, "ours_one_device_s": o1, "ours_patch_grad_s": op, "ours_xla_filter_grad_s": ox,
+          "resnet18_ours_over_torch_xla_filter_grad": ox / t,
+          "ours_s": o, "ours_one_device_s": o1, "ours_xla_filter_grad_s": ox,
           "torch_s": t, "torch_version": torch.__version__, "torch_threads": torch.get_num_threads(),
           "devices": len(jax.devices()), "batch": 4, "input": [3, 270, 480],
           "conv_ops": resnet18_conv_ops(mesh), "winograd_layers": winograd_layers(mesh),
@@ -771,11 +650,9 @@ def bench_peer(reps: int = 5) -> dict:
 
 
 def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pipeline_check: bool = True,
-        profile_parts: bool = True, variants=tuple(VARIANTS), on_partial=None,
-        tried: bool = True) -> dict:
+        profile_parts: bool = True, variants=tuple(VARIANTS), on_partial=None) -> dict:
   """Runs the benchmark; `on_partial(out)`, if given, is called with the results so far after each section
-  (the matmul peak, each size, the pipeline, the peer), so a run that dies late keeps what it measured.
-  `tried` adds `alternatives`."""
+  (the matmul peak, each size, the pipeline, the peer), so a run that dies late keeps what it measured."""
   steps = {**STEPS, **(steps or {})}
   partial = on_partial or (lambda _: None)
   t_start = time.perf_counter()
@@ -802,16 +679,11 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
       if condconv.model.spec.image_backbone == "cnn":
         res["conv_impl"] = conv_impl(condconv, reps=7)
       if condconv.model.spec.image_backbone != "vit":
-        log(f"{size}: skipping dropped convolutional encoders")
-        res["skip_convs"] = skip_convs(size, steps=24 if size == "cpu" else 8)
+        log(f"{size}: skipping dropped encoders")
+        res["skip_dropped"] = skip_dropped(size, steps=24 if size == "cpu" else 8)
       if condconv.model.spec.image_backbone == "resnet18":
-        log(f"{size}: ResNet convolutions, Winograd against xla_patch_grad")
+        log(f"{size}: ResNet convolutions, Winograd against XLA's")
         res["resnet_conv"] = resnet_conv(size)
-      if size == "cpu":
-        log(f"{size}: transformer dropout, ours against flax's")
-        res["dropout_impl"] = dropout_impl(size)
-        log(f"{size}: BatchNorm variance, one pass against two")
-        res["batchnorm_variance"] = batchnorm_variance(size)
     out[size] = res
     partial(out)
     del condconv  # free this size's compiled steps and states before the next size
@@ -824,9 +696,6 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
     log("peer: ResNet-18 against torch")
     out["peer"] = bench_peer()
     partial(out)
-  if tried:
-    log("alternatives: bf16, jax.checkpoint, NCHW on the paper ResNet-18")
-    out["alternatives"] = alternatives()
   out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
   out["wall_s"] = time.perf_counter() - t_start
   return out

@@ -125,8 +125,10 @@ def _dir_mb(path: str) -> float:
 
 
 def _run_child(*args) -> dict:
-  out = subprocess.run([sys.executable, "-m", "flexloc_jax.data.bench", *args], check=True, capture_output=True,
-                       text=True)
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
+  env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+  out = subprocess.run([sys.executable, "-m", "flexloc_jax.lab.data_bench", *args], check=True, capture_output=True,
+                       text=True, env=env)
   return json.loads(out.stdout.strip().splitlines()[-1])
 
 

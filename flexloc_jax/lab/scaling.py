@@ -17,7 +17,8 @@ import numpy as np
 from flexloc_jax import config as config_lib
 from flexloc_jax.data.batch import host_inputs
 from flexloc_jax.runtime import sharding
-from flexloc_jax.train import state as state_lib
+from flexloc_jax.train import setup
+
 
 def _random_batch(config, rows: int, seed: int = 0) -> dict:
   """A host batch of the configured shapes with finite random values (timing only)."""
@@ -39,21 +40,13 @@ def _random_batch(config, rows: int, seed: int = 0) -> dict:
   return batch
 
 
-def _bench_worker(conditioning: str, size: str, batch_size: int, steps: int) -> dict:
+def _bench_worker(variant: str, size: str, batch_size: int, steps: int) -> dict:
   """Samples/s of the sharded train step over all visible devices (run in a child with fake devices)."""
-  cfg = config_lib.get_config(conditioning, size)
+  cfg = config_lib.get_config(variant, size)
   cfg.train.batch_size = cfg.train.eval_batch_size = batch_size
-  mesh = make_mesh(cfg)
-  model = models.build_model(cfg)
-  variables = models.init_variables(model, jax.random.key(0), cfg)
-  tx = train.make_optimizer(cfg, variables["params"], model.spec)
-  state = train.TrainState(jnp.int32(0), variables["params"], variables.get("batch_stats", {}),
-                           tx.init(variables["params"]))
-  state_sh = state_shardings(state, mesh, cfg)
-  state = put_global(state, state_sh)
-  batch_sh = batch_sharding(mesh)
-  step = train.jit_train_step(model, cfg, tx, state_sh, batch_sh)
-  batch = shard_batch(train.host_inputs(_random_batch(cfg, batch_size)), batch_sh, batch_size)
+  run = setup.create(cfg, sharding.make_mesh(cfg), seed=0)
+  state, step = run.state, run.train_step
+  batch = sharding.shard_batch(host_inputs(_random_batch(cfg, batch_size)), run.batch_sharding, batch_size)
   base = jax.random.key(0)
   t0 = time.perf_counter()
   state, metrics = step(state, batch, jax.random.fold_in(base, 0))
@@ -71,7 +64,7 @@ def _bench_worker(conditioning: str, size: str, batch_size: int, steps: int) -> 
           "min_step_s": float(np.min(times)), "samples_per_s": batch_size / step_s, "first_step_s": compile_s}
 
 
-def scaling_benchmark(device_counts: Sequence[int] = (1, 4), *, conditioning: str = "condconv", size: str = "tiny",
+def scaling_benchmark(device_counts: Sequence[int] = (1, 4), *, variant: str = "condconv", size: str = "tiny",
                       batch_size: int = 16, steps: int = 30, timeout_s: float = 900) -> dict:
   """Samples/s (median step) of the sharded train step on 1..4 fake CPU devices at one global batch; one
   child process per device count.
@@ -79,21 +72,24 @@ def scaling_benchmark(device_counts: Sequence[int] = (1, 4), *, conditioning: st
   The fake devices (`--xla_force_host_platform_device_count`) share this machine's cores, so the work per step
   is the same at every count and the ideal is no change: `efficiency` = samples/s on the most devices /
   samples/s on the fewest measures the SPMD overhead (partitioning, collectives), not a speedup. On real
-  accelerators the same program gives up to `devices` times the throughput.
+  accelerators the same program gives up to `devices` times the throughput. `variant` is a config variant
+  (`config.VARIANTS`).
   """
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
   rows = []
   for n in device_counts:
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}",
-               JAX_PLATFORMS="cpu")
-    code = ("import json; from flexloc_jax import sharding; "
-            f"print(json.dumps(sharding._bench_worker({conditioning!r}, {size!r}, {batch_size}, {steps})))")
+               JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
+    code = ("import json; from flexloc_jax.lab import scaling; "
+            f"print(json.dumps(scaling._bench_worker({variant!r}, {size!r}, {batch_size}, {steps})))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=timeout_s)
     if out.returncode:
       raise RuntimeError(f"benchmark child ({n} devices) failed: {out.stderr.strip().splitlines()[-1:]}")
     rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
   lo, hi = rows[0], rows[-1]
   return {"benchmark": "sharded train step, fake CPU devices sharing the host's cores (overhead, not speedup)",
-          "conditioning": conditioning, "size": size, "global_batch": batch_size, "cores": os.cpu_count(),
+          "variant": variant, "size": size, "global_batch": batch_size, "cores": os.cpu_count(),
           "runs": rows, "efficiency": hi["samples_per_s"] / lo["samples_per_s"],
           "efficiency_definition": f"samples/s on {hi['devices']} devices / samples/s on {lo['devices']}; ideal 1.0"}
 

@@ -1,0 +1,150 @@
+"""The plan of the reproduction: every run (`PLAN`), the steps per size and mode (`STEPS`), and `make_plan`,
+which turns them into the runs of one invocation."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+from typing import Optional, Sequence
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))  # the repo
+SIZES = ("tiny", "cpu", "paper")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanRow:
+  """One experiment: run `name` for each of its seeds."""
+  name: str                      # run name: workdirs OUT/runs/<name>-seed<k>
+  config: str                    # config file under configs/
+  study: str                     # main (Table I, CDF, overhead) | dropout | pretrain | motivation | steps
+  overrides: tuple = ()          # ((config key, value), ...) beyond the size's defaults
+  seeds: str = "all"             # "all": the --seeds seeds; "one": seed 0 only
+  splits: tuple = ("test",)      # bin/evaluate splits ("heldout": the train frames the run held out)
+  subsets: bool = False          # bin/evaluate also evaluates each modality subset (the dropout ablation's rows)
+  select_last: bool = False      # validate only at the last step: the final checkpoint, no model selection
+  steps_factor: int = 1          # train this many times the plan's steps (pretraining unchanged); --quick
+                                 # leaves such rows out (at the quick steps they would repeat another row)
+  opt_in: bool = False           # run only with --steps_study (or when named in --variants); the report
+                                 # still includes its finished runs
+
+
+PLAN = (
+    # Table I, the CDF and the overhead table: every variant with the paper's training recipe.
+    PlanRow("early", "early", "main"),
+    PlanRow("condconv", "condconv", "main", subsets=True),
+    PlanRow("cln", "cln", "main"),
+    PlanRow("late", "late", "main"),
+    PlanRow("both", "both", "main"),
+    PlanRow("pose_token", "pose_token", "main"),
+    PlanRow("cross_attention", "cross_attention", "main"),
+    # Modality dropout: condconv (keep prob 0.5 in "condconv") against keep prob 1.0 (no dropout).
+    PlanRow("condconv-nodropout", "condconv", "dropout", (("train.modality_keep_prob", 1.0),), seeds="one",
+            subsets=True),
+    # Backbone pretraining: condconv and cln (pretrained in "condconv", "cln") from scratch.
+    PlanRow("condconv-nopretrain", "condconv", "pretrain", (("pretrain.enabled", False),), seeds="one"),
+    PlanRow("cln-nopretrain", "cln", "pretrain", (("pretrain.enabled", False),), seeds="one"),
+    # Motivation: early fusion on the first 80% of train view 0's frames (pretraining too), tested on the held-out
+    # 20% of that view and on the unseen test views; no model selection on the (unseen) validation views.
+    PlanRow("early-1view", "early", "motivation", (("data.train_views", (0,)), ("data.train_fraction", 0.8)),
+            seeds="one", splits=("test", "heldout"), select_last=True),
+    # Training length: early fusion and CLN at 3x the steps. At the plan's steps CLN had not separated from
+    # early fusion; is it undertrained (CLN's pose pathway, two scalars per norm, learns slowly)?
+    # Opt-in (--steps_study): ~9 min a run on 2 cores (the two together 9m40s at --jobs=2, 2026-12-17).
+    PlanRow("early-3x", "early", "steps", seeds="one", steps_factor=3, opt_in=True),
+    PlanRow("cln-3x", "cln", "steps", seeds="one", steps_factor=3, opt_in=True),
+)
+MOTIVATION_TRAIN_FRACTION = 0.8
+
+# (train.num_steps, pretrain.steps per backbone) per size and mode. cpu full: the 25 runs within 90 minutes on
+# 2 cores (--jobs=2, ~7 minutes a run); every model has left the initial plateau by ~350 steps. quick: a smoke
+# run of the whole plan within 15 minutes (too short for the models to learn).
+STEPS = {
+    "tiny": {"full": (20, 4), "quick": (4, 2)},
+    "cpu": {"full": (500, 200), "quick": (60, 20)},
+    "paper": {"full": (100_000, 3000), "quick": (2000, 100)},
+}
+FULL_SEEDS = 3
+
+
+@dataclasses.dataclass
+class Run:
+  row: PlanRow
+  seed: int
+  workdir: str
+  size: str
+  steps: int
+  pretrain_steps: int
+  data_root: Optional[str] = None
+
+  @property
+  def name(self) -> str:
+    return f"{self.row.name}-seed{self.seed}"
+
+  def overrides(self) -> dict:
+    """Config overrides (key -> value) of this run, train.num_steps included."""
+    out = {"seed": self.seed, "train.num_steps": self.steps, "pretrain.steps": self.pretrain_steps}
+    if self.data_root:
+      out["data.root"] = self.data_root
+    # Every run of the reproduction shares one pretraining cache (files keyed by what they depend on, so the
+    # variants of one seed pretrain each backbone once; train.pretrain_backbones).
+    out["pretrain.cache_dir"] = os.path.join(os.path.dirname(os.path.dirname(self.workdir)), "pretrain-cache")
+    out.update(dict(self.row.overrides))
+    if self.row.select_last:
+      out["train.eval_every"] = self.steps
+    return out
+
+  def train_command(self) -> list:
+    args = [sys.executable, os.path.join(ROOT, "bin", "train"),
+            f"--config={os.path.join(ROOT, 'configs', self.row.config + '.py')}:{self.size}",
+            f"--workdir={self.workdir}"]
+    return args + [f"--config.{k}={_flag_value(v)}" for k, v in self.overrides().items()]
+
+  def eval_dir(self, split: str) -> str:
+    return os.path.join(self.workdir, f"eval-{split}")
+
+  def eval_command(self, split: str) -> list:
+    return ([sys.executable, os.path.join(ROOT, "bin", "evaluate"), f"--workdir={self.workdir}",
+             f"--out={self.eval_dir(split)}", f"--split={split}"]
+            + ([] if self.row.subsets else ["--nosubsets"]) + ([] if self.has_summary(split) else ["--nosummary"]))
+
+  def has_summary(self, split: str) -> bool:
+    """Params and MACs depend on the variant's config alone: the overhead table needs them once per main row,
+    from its first seed's test evaluation (the others skip its two compilations)."""
+    return split == "test" and self.row.study == "main" and self.seed == 0
+
+
+def _flag_value(v) -> str:
+  return v if isinstance(v, str) else repr(v)
+
+
+def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int] = None,
+              pretrain_steps: Optional[int] = None, variants: Sequence[str] = (),
+              data_root: Optional[str] = None, steps_study: bool = False) -> list:
+  """The runs of `PLAN` (restricted to the row names in `variants`, when given) for `seeds` seeds. Opt-in
+  rows are included with `steps_study` or when `variants` names them."""
+  if size not in SIZES:
+    raise ValueError(f"--size={size}: expected one of {', '.join(SIZES)}")
+  if seeds < 1:
+    raise ValueError(f"--seeds={seeds}: expected >= 1")
+  names = [r.name for r in PLAN]
+  unknown = [v for v in variants if v not in names]
+  if unknown:
+    raise ValueError(f"--variants: unknown {', '.join(unknown)}; the plan has {', '.join(names)}")
+  default_steps, default_pre = STEPS[size]["quick" if quick else "full"]
+  steps = default_steps if steps is None else steps
+  pretrain_steps = default_pre if pretrain_steps is None else pretrain_steps
+  if steps < 1 or pretrain_steps < 1:
+    raise ValueError(f"--steps={steps} / --pretrain_steps={pretrain_steps}: expected >= 1")
+  runs = []
+  for row in PLAN:
+    if (variants and row.name not in variants) or (quick and row.steps_factor != 1):
+      continue
+    if row.opt_in and not steps_study and row.name not in variants:
+      continue
+    for seed in (range(seeds) if row.seeds == "all" else (0,)):
+      runs.append(Run(row, seed, os.path.join(out, "runs", f"{row.name}-seed{seed}"), size, steps * row.steps_factor,
+                      pretrain_steps, data_root))
+  # Seed-major: every experiment's first seed runs before any second seed, so an interrupted reproduction
+  # already has one seed of everything (its report says which runs are missing).
+  return sorted(runs, key=lambda r: r.seed)
+

@@ -1,0 +1,647 @@
+"""The report: each run's numbers from its outputs (`collect`), mean +- std over seeds (`_agg`), comparisons
+against the seed spread (`compare`), and OUT/REPORT.md, report.json, cdf.png, table1.png (`write_report`, one
+function per section)."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from typing import Optional, Sequence
+
+import numpy as np
+
+from flexloc_jax import data as data_lib
+from flexloc_jax.lab.reproduce.plan import PLAN, ROOT, Run
+from flexloc_jax.lab.reproduce.runner import LOG_NAME, _fmt_s, _read_json, _write_json, git_commit
+
+# ------------------------------------------------------------------------------------------ paper numbers
+
+# From the FlexLoc paper (IROS 2024): Table I, its overhead table and its text. cm, mean Euclidean
+# ground-plane error on the 5 unseen test viewpoints, mean (std) over 3 seeds.
+PAPER_SOURCE = "FlexLoc (IROS 2024), Table I, its overhead table and its text"
+PAPER = {
+    "table1": {  # Table I: (per-view means, per-view stds, average mean, average std)
+        "condconv": ([17.10, 14.45, 13.30, 11.89, 14.67], [0.96, 0.68, 1.06, 1.07, 2.03], 14.28, 1.16),
+        "cln": ([20.50, 24.88, 21.98, 24.38, 18.45], [0.55, 2.78, 4.04, 11.90, 2.33], 22.04, 4.32),
+        "early": ([32.61, 24.66, 26.52, 24.25, 26.29], [3.57, 3.27, 3.40, 7.38, 5.78], 26.86, 4.68),
+        "late": ([33.69, 25.36, 20.93, 32.97, 24.71], [4.97, 1.16, 0.05, 1.23, 1.94], 27.53, 1.87),
+    },
+    "claims_pct": {("condconv", "early"): 46.8, ("cln", "early"): 17.9, ("condconv", "late"): 48.0},
+    "averages": {"both": 16.11, "cross_attention": 56.0},  # table "params"; cross-attention figure (cm)
+    "p90_cm": {"condconv": 25.0},  # "20 cm below the next best method"
+    "pretraining": {"condconv": (14.28, 14.92), "cln": (22.04, 29.14)},  # (pretrained, from scratch)
+    "overhead": {  # (extra params, extra params %, extra MACs, extra MACs %) against early fusion
+        "condconv": ("+53,904", "+0.19%", "+95.46 M", "+0.57%"),
+        "cln": ("-11,788", "-0.04%", "-54.04 M", "-0.32%"),
+        "both": ("+42,116", "+0.15%", "+41.28 M", "+0.24%"),
+    },
+    "dropout": "without modality dropout the model over-relies on the camera: depth-only 150 cm, mmWave-only 60 cm; "
+               "with it, accuracy holds without the camera",
+    "motivation": "early and late fusion trained on one viewpoint exceed 1 m of error on a new sensor placement; "
+                  "same-viewpoint early fusion 12.91 cm, late fusion 20.98 cm",
+    "cond_compare": "CondConv and CLN about 20% better than a pose token; cross-attention inside the backbones 56 cm",
+}
+
+LABELS = {
+    "condconv": "FlexLoc (CondConv)", "cln": "FlexLoc-light (CLN)", "both": "CondConv + CLN",
+    "early": "Early fusion (no pose)", "late": "Late fusion (pose transform + Kalman)",
+    "pose_token": "Pose token", "cross_attention": "Cross-attention pose fusion",
+}
+
+
+# ------------------------------------------------------------------------------------------ numbers of the runs
+
+
+def mean_std(values) -> dict:
+  v = np.asarray([x for x in values if x is not None], np.float64)
+  if len(v) == 0:
+    return {"mean": None, "std": None, "runs": 0}
+  return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else None, "runs": int(len(v))}
+
+
+def _fmt(ms: Optional[dict], digits: int = 2) -> str:
+  if not ms or ms.get("mean") is None:
+    return "n/a"
+  text = f"{ms['mean']:.{digits}f}"
+  return text + (f" ± {ms['std']:.{digits}f}" if ms.get("std") is not None else "")
+
+
+def _pct(x: Optional[float], digits: int = 1) -> str:
+  return "n/a" if x is None else f"{x:+.{digits}f}%"
+
+
+def collect(runs: Sequence[Run], outcomes: Optional[dict] = None) -> dict:
+  """Per plan row: the finished runs' numbers from their results.json and eval-<split>/report.json.
+  `outcomes`: this invocation's records by run name (they know failures no workdir records)."""
+  rows = {}
+  for run in runs:
+    entry = rows.setdefault(run.row.name, {"row": run.row, "runs": [], "missing": []})
+    rec = (outcomes or {}).get(run.name) or _read_json(os.path.join(run.workdir, "reproduce.json")) or {}
+    results = _read_json(os.path.join(run.workdir, "results.json"))
+    evals = {s: _read_json(os.path.join(run.eval_dir(s), "report.json")) for s in run.row.splits}
+    if not (results and "test" in results and all(evals.values())):
+      entry["missing"].append({"name": run.name, "status": rec.get("status", "not run"), "error": rec.get("error")})
+      continue
+    r = {"name": run.name, "seed": run.seed, "workdir": run.workdir, "steps": int(results["steps"]),
+         "best_step": results.get("best_step"), "train_wall_s": rec.get("train_wall_s"),
+         "eval_wall_s": rec.get("eval_wall_s"), "commit": (rec.get("commit") or {}).get("commit"),
+         "config": _read_json(os.path.join(run.workdir, "config.json")) or {}, "splits": {}}
+    for split, doc in evals.items():
+      headline = doc["headline"]
+      stats = doc["runs"][0]["estimators"][headline]
+      r["splits"][split] = {
+          "headline": headline,
+          "views": {v: s["mean_cm"] for v, s in stats["views"].items()},
+          "average": stats["view_average_cm"],
+          "p90": stats["overall"]["p90_cm"],
+          "subsets": {name: sub["estimators"][headline]["view_average_cm"]["mean"]
+                      for name, sub in doc["modality_subsets"].items()},
+          "frames": stats["overall"]["frames"],
+      }
+      if split == "test":
+        r["summary"] = _read_json(os.path.join(run.eval_dir(split), "summary.json"))
+        r["errors"] = _read_errors(os.path.join(run.eval_dir(split), "predictions.csv"), headline)
+        r["spread"] = _read_spread(os.path.join(run.eval_dir(split), "predictions.csv"), headline)
+    r["train_dist_end"] = _train_dist_end(os.path.join(run.workdir, "metrics.jsonl"))
+    entry["runs"].append(r)
+  return rows
+
+
+def _read_spread(path: str, estimator: str) -> dict:
+  """RMS distance of the predictions (and of the ground truth) from their own mean over the test frames, cm:
+  a model that ignores its inputs predicts nearly the same point everywhere (spread ~0)."""
+  with open(path, newline="") as fh:
+    rows = [r for r in csv.DictReader(fh) if r["estimator"] == estimator]
+  pred = np.asarray([[float(r["pred_x_cm"]), float(r["pred_z_cm"])] for r in rows])
+  gt = np.asarray([[float(r["gt_x_cm"]), float(r["gt_z_cm"])] for r in rows])
+  rms = lambda a: float(np.sqrt(np.mean(np.sum((a - a.mean(0)) ** 2, -1)))) if len(a) else float("nan")
+  return {"pred_cm": rms(pred), "gt_cm": rms(gt)}
+
+
+def _train_dist_end(path: str) -> Optional[float]:
+  """Mean training distance (cm, under modality dropout) of the last 5 logged training steps, or None."""
+  try:
+    with open(path) as fh:
+      rows = [json.loads(line) for line in fh if line.strip()]
+  except (OSError, ValueError):
+    return None
+  dist = [r["dist_cm"] for r in rows if r.get("kind") == "train" and "dist_cm" in r]
+  return float(np.mean(dist[-5:])) if dist else None
+
+
+def _read_errors(path: str, estimator: str) -> np.ndarray:
+  with open(path, newline="") as fh:
+    return np.asarray([float(row["error_cm"]) for row in csv.DictReader(fh) if row["estimator"] == estimator])
+
+
+def _agg(entry: dict, split: str = "test") -> dict:
+  """Mean +- std over the seeds of a plan row: per view, average, p90, modality subsets."""
+  rs = [r["splits"][split] for r in entry["runs"] if split in r["splits"]]
+  if not rs:
+    return {}
+  views = list(rs[0]["views"])
+  return {"views": {v: mean_std([r["views"].get(v) for r in rs]) for v in views},
+          "average": mean_std([r["average"] for r in rs]), "p90": mean_std([r["p90"] for r in rs]),
+          "subsets": {s: mean_std([r["subsets"].get(s) for r in rs]) for s in rs[0]["subsets"]},
+          "headline": rs[0]["headline"], "seeds": len(rs)}
+
+
+def _training_length(rows: dict) -> dict:
+  """Seed 0 of `early`/`cln` against their 3x-steps rows: {rows: {name: test cm, steps, best steps}} ({} when
+  none has both)."""
+  out = {}
+  for name in ("early", "cln"):
+    short = [r for r in (rows.get(name) or {}).get("runs", []) if r["seed"] == 0]
+    long = (rows.get(f"{name}-3x") or {}).get("runs", [])
+    if short and long:
+      a, b = short[0], long[0]
+      out[name] = {"cm": a["splits"]["test"]["average"], "steps": a["steps"], "best_step": a["best_step"],
+                   "long_cm": b["splits"]["test"]["average"], "long_steps": b["steps"],
+                   "long_best_step": b["best_step"]}
+  if not out:
+    return {}
+  doc = {"rows": out}
+  if len(out) == 2:
+    doc["cln_vs_early_pct"] = 100.0 * (out["early"]["long_cm"] - out["cln"]["long_cm"]) / out["early"]["long_cm"]
+  return doc
+
+
+def compare(a: dict, b: dict) -> dict:
+  """A against B (view averages, mean +- std over seeds): improvement in % of B; is the gap, better or worse,
+  beyond the seed spread?"""
+  if not a or not b or a["average"]["mean"] is None or b["average"]["mean"] is None:
+    return {"available": False}
+  ma, mb = a["average"]["mean"], b["average"]["mean"]
+  sa, sb = a["average"]["std"], b["average"]["std"]
+  spread = None if sa is None or sb is None else sa + sb
+  return {"available": True, "a_cm": ma, "b_cm": mb, "improvement_pct": 100.0 * (mb - ma) / mb,
+          "gap_cm": mb - ma, "spread_cm": spread,
+          "beyond_spread": None if spread is None else bool(abs(mb - ma) > spread)}  # either direction
+
+
+def _paper_pct(a: str, b: str) -> Optional[float]:
+  t = PAPER["table1"]
+  if a in t and b in t:
+    return 100.0 * (t[b][2] - t[a][2]) / t[b][2]
+  return None
+
+
+def _verdict(c: dict, a: str, b: str) -> str:
+  if not c.get("available"):
+    return f"{LABELS[a]} vs {LABELS[b]}: not available (runs missing)."
+  if c["beyond_spread"] is None:
+    verdict = "cannot be told against the seed spread (one seed)"
+  elif c["beyond_spread"]:
+    verdict = (f"{'better' if c['gap_cm'] > 0 else 'worse'} by more than the seed spread "
+               f"({abs(c['gap_cm']):.2f} cm gap > {c['spread_cm']:.2f} cm)")
+  else:
+    verdict = f"not separated from it by more than the seed spread ({c['gap_cm']:+.2f} cm gap <= {c['spread_cm']:.2f} cm)"
+  claimed = PAPER["claims_pct"].get((a, b))
+  paper = _paper_pct(a, b)
+  paper_text = (f"paper: {claimed:.1f}% better" if claimed is not None else
+                f"paper: {paper:+.1f}% from Table I" if paper is not None else "paper: no number")
+  return (f"**{LABELS[a]} vs {LABELS[b]}** on the unseen test views: {c['a_cm']:.2f} vs {c['b_cm']:.2f} cm, "
+          f"{c['improvement_pct']:+.1f}% ({paper_text}); {verdict}.")
+
+
+def write_cdf(path: str, rows: dict, names: Sequence[str]) -> dict:
+  """All methods' frame-error CDFs (seeds pooled) on one plot; {name: pooled p90}."""
+  import matplotlib
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt
+  fig, ax = plt.subplots(figsize=(7.0, 4.6))
+  pooled = {}
+  for i, name in enumerate(names):
+    errs = [r["errors"] for r in rows[name]["runs"] if r.get("errors") is not None and len(r["errors"])]
+    if not errs:
+      continue
+    e = np.sort(np.concatenate(errs))
+    pooled[name] = float(np.percentile(e, 90))
+    ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", color=f"C{i % 10}",
+            label=f"{LABELS.get(name, name)} (p90 {pooled[name]:.1f} cm)")
+  ax.axhline(0.9, color="0.6", lw=0.8, ls=":")
+  ax.set_xlabel("error on the ground plane (cm)")
+  ax.set_ylabel("fraction of frames (unseen test views, seeds pooled)")
+  ax.set_xlim(left=0)
+  ax.set_ylim(0, 1.01)
+  ax.grid(alpha=0.3)
+  ax.legend(fontsize=7, loc="lower right")
+  ax.set_title("CDF of localization error, all methods")
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+  return pooled
+
+
+def write_table1_plot(path: str, aggs: dict, names: Sequence[str], views: Sequence[str]) -> None:
+  """Per-view mean error bars (+- std over seeds) of every method."""
+  import matplotlib
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt
+  cols = list(views) + ["average"]
+  fig, ax = plt.subplots(figsize=(max(6.4, 1.2 * len(cols) + 2), 4.2))
+  width = 0.8 / max(1, len(names))
+  for i, name in enumerate(names):
+    a = aggs[name]
+    cells = [a["views"].get(v, {}) for v in views] + [a["average"]]
+    means = [c.get("mean") if c.get("mean") is not None else np.nan for c in cells]
+    stds = [c.get("std") or 0.0 for c in cells]
+    ax.bar(np.arange(len(cols)) + (i - (len(names) - 1) / 2) * width, means, width, yerr=stds, capsize=2,
+           color=f"C{i % 10}", label=LABELS.get(name, name))
+  ax.set_xticks(np.arange(len(cols)), cols)
+  ax.set_ylabel("mean error (cm), mean ± std over seeds")
+  ax.grid(alpha=0.3, axis="y")
+  ax.legend(fontsize=7)
+  ax.set_title("Zero-shot error on the unseen test views (Table I analogue)")
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
+def _invocations(out: str) -> list:
+  try:
+    with open(os.path.join(out, LOG_NAME)) as fh:
+      return [json.loads(line) for line in fh if line.strip()]
+  except (OSError, ValueError):
+    return []
+
+
+
+# ------------------------------------------------------------------------------------------ REPORT.md
+
+HEADLINE_PAIRS = (("condconv", "early"), ("condconv", "late"), ("cln", "early"), ("cln", "late"))
+
+
+def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[dict] = None) -> dict:
+  """OUT/REPORT.md, report.json, cdf.png, table1.png from the finished runs; returns report.json's dict."""
+  rows = collect(runs, outcomes)
+  aggs = {name: _agg(e) for name, e in rows.items()}
+  main = [r.name for r in PLAN if r.study == "main" and r.name in rows and aggs[r.name]]
+  views = []
+  for name in main:
+    views += [v for v in aggs[name]["views"] if v not in views]
+  invocations = [i for i in _invocations(out) if not i.get("report_only")]
+  last = invocations[-1] if invocations else None
+  commit = git_commit()
+  # The report's own outputs (this directory) being rewritten is not a change to the code that made them.
+  inside = os.path.relpath(out, ROOT) + "/"
+  commit["dirty"] = [d for d in commit["dirty"] if not d.startswith(inside)]
+  done_runs = [r for e in rows.values() for r in e["runs"]]
+  missing = [m for e in rows.values() for m in e["missing"]]
+  motivation = _motivation(rows, aggs)
+  comparisons = {f"{a}_vs_{b}": compare(aggs.get(a), aggs.get(b)) for a, b in HEADLINE_PAIRS}
+  pooled = write_cdf(os.path.join(out, "cdf.png"), rows, main) if main else {}
+  if main:
+    write_table1_plot(os.path.join(out, "table1.png"), aggs, main, views)
+  overhead = _overhead(rows, main)
+  pretraining = _pretraining(aggs)
+  training_length = _training_length(rows)
+  sections = (
+      _header_section(size, len(runs), commit, invocations, done_runs, missing),
+      _headline_section(comparisons, motivation),
+      _table1_section(aggs, main, views),
+      _cdf_section(aggs, main, pooled),
+      _overhead_section(rows, main, overhead),
+      _dropout_section(aggs),
+      _pretraining_section(aggs, done_runs, pretraining),
+      _training_length_section(training_length),
+      _learning_section(rows),
+      _findings_section(),
+      _motivation_section(motivation),
+      _runs_section(rows, out),
+  )
+  with open(os.path.join(out, "REPORT.md"), "w") as fh:
+    fh.write("\n".join(line for section in sections for line in section))
+  doc = {"size": size, "commit": commit, "invocation": last, "views": views,
+         "aggregates": {k: {kk: vv for kk, vv in v.items()} for k, v in aggs.items() if v},
+         "comparisons": comparisons, "pooled_p90_cm": pooled, "overhead": overhead, "pretraining": pretraining,
+         "training_length": training_length,
+         "motivation": {k: v for k, v in (motivation or {}).items() if k not in ("text", "table")},
+         "runs": [{k: v for k, v in r.items() if k not in ("errors", "config", "summary")} for r in done_runs],
+         "missing": missing, "paper": {k: (v if k != "claims_pct" else {f"{a}_vs_{b}": x for (a, b), x in v.items()})
+                                       for k, v in PAPER.items()}}
+  _write_json(os.path.join(out, "report.json"), doc)
+  return doc
+
+
+def _header_section(size: str, planned: int, commit: dict, invocations: list, done_runs: list,
+                    missing: list) -> list:
+  """Title, provenance (commits, commands, wall times) and what ran."""
+  lines = []
+  add = lines.append
+  last = invocations[-1] if invocations else None
+  add(f"# FlexLoc reproduction on the synthetic `{size}` benchmark")
+  add("")
+  add("Generated by `bin/reproduce` (flexloc_jax/lab/reproduce/) from the run outputs in `runs/` beside this file "
+      "(bin/train's results.json, bin/evaluate's report.json / predictions.csv / summary.json); every number and "
+      "figure below is computed by that code. Paper numbers: " + PAPER_SOURCE + ".")
+  add("")
+  add(f"- Report written from commit `{commit['commit']}`" +
+      (f" (uncommitted changes in {', '.join(commit['dirty'])})" if commit["dirty"] else "") + ".")
+  run_commits = sorted({r["commit"] for r in done_runs if r.get("commit")})
+  if run_commits:
+    add(f"- Runs trained at commit(s): {', '.join(f'`{c}`' for c in run_commits)}.")
+  if last:
+    add(f"- Command: `{last['command']}`")
+    add(f"- Wall time of that invocation: {_fmt_s(last['wall_s'])} (data preparation {_fmt_s(last.get('data_wall_s', 0))}); "
+        f"{len(invocations)} invocation(s) in all, {_fmt_s(sum(i['wall_s'] for i in invocations))} together.")
+  if len(invocations) > 1:
+    add(f"- The invocations (`{LOG_NAME}`), each with the runs it trained:")
+    for i in invocations:
+      add(f"  - {i.get('started', '?')}: `{i['command']}` at `{str(i.get('commit', 'unknown'))[:7]}`, "
+          f"{_fmt_s(i['wall_s'])} (data preparation {_fmt_s(i.get('data_wall_s', 0))}), "
+          f"{len(i.get('executed') or [])} run(s) trained"
+          + (f", {len(i['failed'])} failed" if i.get("failed") else "")
+          + (", interrupted" if i.get("interrupted") else "") + ".")
+  total_train = sum((r.get("train_wall_s") or 0) + (r.get("eval_wall_s") or 0) for r in done_runs)
+  add(f"- Runs finished: {len(done_runs)} of {planned}; their training + evaluation wall time summed: "
+      f"{_fmt_s(total_train)}.")
+  if missing:
+    add(f"- **Missing or failed runs ({len(missing)}):** " + "; ".join(
+        f"`{m['name']}` {m['status']}" + (f" ({m['error']})" if m.get("error") else "") for m in missing))
+  steps = sorted({r["steps"] for r in done_runs})
+  if done_runs:
+    cfg = done_runs[0]["config"]
+    add(f"- Training steps per run: {', '.join(map(str, steps))}; batch {cfg.get('train', {}).get('batch_size')}; "
+        f"pretraining steps per backbone: {', '.join(sorted({str(r['config'].get('pretrain', {}).get('steps')) for r in done_runs}))}; "
+        f"data `{cfg.get('data', {}).get('root')}`.")
+  add("")
+  return lines
+
+
+def _headline_section(comparisons: dict, motivation: Optional[dict]) -> list:
+  """The paper's claims, each against the seed spread."""
+  lines = ["## Headline", ""]
+  for a, b in HEADLINE_PAIRS:
+    lines.append(f"- {_verdict(comparisons[f'{a}_vs_{b}'], a, b)}")
+  if motivation:
+    lines.append(f"- {motivation['text']}")
+  lines += ["", "\"By more than the seed spread\": the gap between the two view averages exceeds the sum of their seed "
+            "standard deviations. Percentages are (error_B - error_A) / error_B.", ""]
+  return lines
+
+
+def _table1_section(aggs: dict, main: Sequence[str], views: Sequence[str]) -> list:
+  """Per-view errors of the main rows, and the paper's Table I."""
+  lines = []
+  add = lines.append
+  add("## Table I analogue: zero-shot error on the unseen test views")
+  add("")
+  add("Mean localization error (cm) per test view, mean ± std over seeds; average = mean of the per-view means. "
+      "Late fusion is its Kalman-filtered estimate, the others the per-frame estimate. Our test views are "
+      "synthetic and not the paper's views, so only the averages compare across the two tables.")
+  add("")
+  add("| model | seeds | " + " | ".join(views) + " | average | paper average |")
+  add("|---|---|" + "---|" * (len(views) + 2))
+  for name in main:
+    a = aggs[name]
+    paper = PAPER["table1"].get(name)
+    paper_avg = (f"{paper[2]:.2f} ± {paper[3]:.2f}" if paper else
+                 f"{PAPER['averages'][name]:.2f}" if name in PAPER["averages"] else "—")
+    add(f"| {LABELS.get(name, name)} | {a['seeds']} | " + " | ".join(_fmt(a["views"].get(v)) for v in views) +
+        f" | **{_fmt(a['average'])}** | {paper_avg} |")
+  add("")
+  add("The paper's Table I (its 5 real test viewpoints):")
+  add("")
+  add("| model | view 1 | view 2 | view 3 | view 4 | view 5 | average |")
+  add("|---|---|---|---|---|---|---|")
+  for name, (m, s, am, asd) in PAPER["table1"].items():
+    add(f"| {LABELS[name]} | " + " | ".join(f"{x:.2f} ± {y:.2f}" for x, y in zip(m, s)) + f" | **{am:.2f} ± {asd:.2f}** |")
+  add("")
+  add(f"Paper, conditioning methods: {PAPER['cond_compare']}.")
+  add("")
+  if main:
+    add("![Table I analogue](table1.png)")
+    add("")
+  return lines
+
+
+def _cdf_section(aggs: dict, main: Sequence[str], pooled: dict) -> list:
+  """The CDF figure and each main row's p90."""
+  lines = ["## CDF of all methods", ""]
+  if main:
+    lines += ["![CDF](cdf.png)", ""]
+  lines += ["| model | p90 (cm), mean ± std over seeds | p90 (cm), seeds pooled | paper p90 |", "|---|---|---|---|"]
+  for name in main:
+    paper = PAPER["p90_cm"].get(name)
+    lines.append(f"| {LABELS.get(name, name)} | {_fmt(aggs[name]['p90'])} | "
+                 f"{'n/a' if name not in pooled else f'{pooled[name]:.2f}'} | "
+                 f"{'—' if paper is None else f'{paper:.0f}'} |")
+  lines.append("")
+  return lines
+
+
+def _overhead(rows: dict, main: Sequence[str]) -> dict:
+  """{name: params, MACs and their overhead against early fusion} from the first summary.json of each row."""
+  overhead = {}
+  for name in main:
+    s = next((r.get("summary") for r in rows[name]["runs"] if r.get("summary")), None)
+    if s:
+      overhead[name] = {"params": s["variant"]["params"], "macs": s["variant"]["macs_per_sample"], **s["overhead"]}
+  return overhead
+
+
+def _overhead_section(rows: dict, main: Sequence[str], overhead: dict) -> list:
+  """Parameters and MACs against early fusion, ours and the paper's."""
+  lines = []
+  add = lines.append
+  add("## Overhead against early fusion")
+  add("")
+  add("Parameters and MACs per sample (3 nodes, 4 modalities) from bin/evaluate's summary.json "
+      "(flexloc_jax.models.summary: XLA cost analysis); the reference model is each variant's config with "
+      "conditioning 'none' (early fusion).")
+  add("")
+  add("| model | params | extra params | MACs per sample | extra MACs | paper extra params | paper extra MACs |")
+  add("|---|---|---|---|---|---|---|")
+  for name in main:
+    if name not in overhead:
+      continue
+    o, p = overhead[name], PAPER["overhead"].get(name)
+    add(f"| {LABELS.get(name, name)} | {o['params']:,} | {o['extra_params']:+,} ({o['extra_params_pct']:+.2f}%) | "
+        f"{o['macs'] / 1e6:,.2f} M | {o['extra_macs_per_sample'] / 1e6:+,.2f} M ({o['extra_macs_pct']:+.2f}%) | "
+        f"{f'{p[0]} ({p[1]})' if p else '—'} | {f'{p[2]} ({p[3]})' if p else '—'} |")
+  add("")
+  return lines
+
+
+def _dropout_section(aggs: dict) -> list:
+  """CondConv with and without modality dropout, on each modality subset."""
+  lines = []
+  add = lines.append
+  add("## Modality-dropout ablation")
+  add("")
+  add("CondConv trained with modality dropout (each modality kept with probability 0.5 per batch) and without "
+      "(keep probability 1.0), each evaluated with the inputs restricted to a modality subset (bin/evaluate "
+      "masks the others). View-average error (cm) on the unseen test views, mean ± std over seeds.")
+  add("")
+  subsets = []
+  for name in ("condconv", "condconv-nodropout"):
+    if aggs.get(name):
+      subsets += [s for s in aggs[name]["subsets"] if s not in subsets]
+  add("| training | seeds | " + " | ".join(subsets) + " |")
+  add("|---|---|" + "---|" * len(subsets))
+  for name, label in (("condconv", "with modality dropout"), ("condconv-nodropout", "without modality dropout")):
+    if aggs.get(name):
+      add(f"| {label} | {aggs[name]['seeds']} | " + " | ".join(_fmt(aggs[name]["subsets"].get(s)) for s in subsets) + " |")
+  add("")
+  add(f"Paper: {PAPER['dropout']}.")
+  add("")
+  return lines
+
+
+PRETRAINING_PAIRS = (("condconv", "condconv-nopretrain"), ("cln", "cln-nopretrain"))
+
+
+def _pretraining(aggs: dict) -> dict:
+  """{name: pretrained against from scratch (`compare`)} for the rows that have either."""
+  return {name: compare(aggs.get(name), aggs.get(scratch)) for name, scratch in PRETRAINING_PAIRS
+          if aggs.get(name) or aggs.get(scratch)}
+
+
+def _pretraining_section(aggs: dict, done_runs: list, pretraining: dict) -> list:
+  """Pretrained against from scratch, ours and the paper's."""
+  lines = []
+  add = lines.append
+  add("## Pretraining ablation")
+  add("")
+  pretrained = {m for r in done_runs if (r["config"].get("pretrain") or {}).get("enabled")
+                for m in r["config"]["pretrain"].get("modalities") or ()}
+  add(f"The {', '.join(data_lib.MODALITY_LABELS[m] for m in data_lib.MODALITIES if m in pretrained) or 'configured'} backbones (config.pretrain.modalities of "
+      "the pretrained runs) each pretrained alone on one training view before the main training "
+      "(config.pretrain.enabled), against training from scratch. View-average error (cm), unseen test views. "
+      "The paper pretrains only the audio and mmWave backbones (its camera and depth ResNets start from ImageNet).")
+  add("")
+  add("| model | pretrained | from scratch | change from pretraining | paper pretrained | paper from scratch |")
+  add("|---|---|---|---|---|---|")
+  for name, scratch in PRETRAINING_PAIRS:
+    if name not in pretraining:
+      continue
+    c, p = pretraining[name], PAPER["pretraining"][name]
+    add(f"| {LABELS[name]} | {_fmt((aggs.get(name) or {}).get('average'))} | {_fmt((aggs.get(scratch) or {}).get('average'))} | "
+        f"{_pct(c.get('improvement_pct')) + ' better' if c.get('available') else 'n/a'} | {p[0]:.2f} | {p[1]:.2f} |")
+  add("")
+  return lines
+
+
+def _training_length_section(training_length: dict) -> list:
+  """Seed 0 of early fusion and CLN at the plan's steps and at 3x (nothing when those runs are absent)."""
+  if not training_length:
+    return []
+  lines = []
+  add = lines.append
+  add("## Training length")
+  add("")
+  add("Seed 0 of early fusion and CLN at the plan's steps and at 3x the steps (pretraining unchanged). View-average "
+      "error (cm) on the unseen test views of the checkpoint selected on the validation views; its step in "
+      "brackets. A model whose selected step stays early has stopped transferring to new placements.")
+  add("")
+  add("| model | plan's steps | 3x steps | change |")
+  add("|---|---|---|---|")
+  for name, t in training_length["rows"].items():
+    add(f"| {LABELS[name]} | {t['cm']:.2f} (step {t['best_step']} of {t['steps']}) | "
+        f"{t['long_cm']:.2f} (step {t['long_best_step']} of {t['long_steps']}) | "
+        f"{_pct(100.0 * (t['cm'] - t['long_cm']) / t['cm'])} better |")
+  if "cln_vs_early_pct" in training_length:
+    add("")
+    add(f"At 3x the steps CLN is {_pct(training_length['cln_vs_early_pct'])} better than early fusion (one seed; "
+        f"paper {_pct(_paper_pct('cln', 'early'))}).")
+  add("")
+  return lines
+
+
+def _learning_section(rows: dict) -> list:
+  """Every run's training distance and prediction spread: did it leave the initial plateau?"""
+  lines = []
+  add = lines.append
+  add("## Did every model learn?")
+  add("")
+  add("A model that has not left the initial plateau predicts about the same point for every frame: its "
+      "prediction spread on the test frames (RMS distance of its predictions from their mean) is far below the "
+      "ground truth's. Training distance: the last 5 logged training steps, under modality dropout.")
+  add("")
+  add("| run | training distance (cm) | test prediction spread (cm) | ground-truth spread (cm) | test view average (cm) |")
+  add("|---|---|---|---|---|")
+  for name, e in rows.items():
+    for r in e["runs"]:
+      sp = r.get("spread") or {}
+      td = r.get("train_dist_end")
+      add(f"| {r['name']} | {'' if td is None else f'{td:.1f}'} | {sp.get('pred_cm', float('nan')):.1f} | "
+          f"{sp.get('gt_cm', float('nan')):.1f} | {r['splits']['test']['average']:.2f} |")
+  add("")
+  return lines
+
+
+def _findings_section() -> list:
+  """Where the findings are: they are prose, kept with the project's documentation, not generated here."""
+  return ["## Findings", "",
+          "What the reproduction found and what was changed because of it (the image backbones that first learned "
+          "nothing, CLN's norm and its slow pose pathway, the speed fixes, what was tried and not adopted), with "
+          "the command behind each, is in the repository's `docs/FINDINGS.md`.", ""]
+
+
+def _motivation_section(motivation: Optional[dict]) -> list:
+  """The one-view early-fusion model on its own view and on the unseen ones."""
+  return ["## Motivation study: early fusion trained on one view", "",
+          motivation["table"] if motivation else "Not run.", "",
+          f"Paper: {PAPER['motivation']}.", ""]
+
+
+def _runs_section(rows: dict, out: str) -> list:
+  """Every planned run: finished (steps, checkpoint, wall times, workdir) or missing (why)."""
+  lines = []
+  add = lines.append
+  add("## Runs")
+  add("")
+  add("| run | study | steps | checkpoint step | test view average (cm) | train wall | eval wall | workdir |")
+  add("|---|---|---|---|---|---|---|---|")
+  for name, e in rows.items():
+    for r in e["runs"]:
+      add(f"| {r['name']} | {e['row'].study} | {r['steps']} | {r['best_step']} | {r['splits']['test']['average']:.2f} | "
+          f"{_fmt_s(r['train_wall_s'] or 0)} | {_fmt_s(r['eval_wall_s'] or 0)} | `{os.path.relpath(r['workdir'], out)}` |")
+    for m in e["missing"]:
+      add(f"| {m['name']} | {e['row'].study} | {m['status']} | | | | | {m.get('error') or ''} |")
+  add("")
+  add("Runs resume and skip: rerunning the command trains only what is missing. `bin/reproduce --report_only` "
+      "rewrites this file from the finished runs.")
+  add("")
+  return lines
+
+
+def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
+  """The one-view early-fusion model on held-out frames of its view and on the unseen test views."""
+  e = rows.get("early-1view")
+  if not e or not e["runs"]:
+    return None
+  same = _agg(e, "heldout")
+  new = aggs["early-1view"]
+  all_views = aggs.get("early")
+  cfg = e["runs"][0]["config"].get("data", {})
+  trained = ", ".join(same["views"]) + f" (data.train_views={tuple(cfg.get('train_views') or ())})"
+  c = compare(same, new)  # "same" better than "new" by c's improvement
+  ratio = new["average"]["mean"] / same["average"]["mean"] if same["average"]["mean"] else None
+  if c["beyond_spread"] is None:
+    verdict = "degrades on the new views" if c["gap_cm"] > 0 else "does not degrade"
+    verdict += " (one seed: the seed spread is unknown)"
+  elif c["beyond_spread"] and c["gap_cm"] > 0:
+    verdict = "degrades on the new views by more than the seed spread"
+  else:
+    verdict = "does not degrade on the new views by more than the seed spread"
+  text = (f"**Motivation study:** early fusion trained on train view(s) {trained} only: {same['average']['mean']:.2f} cm on "
+          f"held-out frames of that view, {new['average']['mean']:.2f} cm on the unseen test views "
+          f"({ratio:.1f}x); it {verdict}" +
+          (f"; early fusion trained on all train views: {all_views['average']['mean']:.2f} cm on the unseen views"
+           if all_views else "") + ". Paper: > 100 cm on a new placement vs 12.91 cm same-view.")
+  tviews = list(new["views"])
+  table = [f"Trained on train view(s) {trained}: the first {100 * float(cfg.get('train_fraction', 1)):.0f}% of its frames "
+           f"(pretraining too); validated only at the last step (no model selection on the unseen validation views). "
+           f"Mean error (cm), mean ± std over {new['seeds']} seed(s).", "",
+           "| model | held-out frames of the trained view | " + " | ".join(tviews) + " | unseen test views average |",
+           "|---|---|" + "---|" * (len(tviews) + 1),
+           f"| early fusion, one view | {_fmt(same['average'])} | " + " | ".join(_fmt(new["views"][v]) for v in tviews) +
+           f" | **{_fmt(new['average'])}** |"]
+  if all_views:
+    table.append("| early fusion, all train views | — | " + " | ".join(_fmt(all_views["views"].get(v)) for v in tviews) +
+                 f" | **{_fmt(all_views['average'])}** |")
+  return {"text": text, "table": "\n".join(table), "same_view": same["average"], "new_views": new["average"],
+          "ratio": ratio, "comparison": c}
+
