@@ -90,17 +90,17 @@ def _model(variant: str, size: str) -> ml_collections.ConfigDict:
   # modulates it: 'batch' is a conditional BatchNorm, the early model's backbone at the (0, 0) pair, with the
   # same pretrained weights; 'layer' is the reference's ResNet form, ConditionalLN((1,1,1)) (docs/FINDINGS.md).
   m.cnn_norm = "batch"
-  m.cnn_conv = "patches"             # SmallCNN conv: patches (shifted views + one matmul, faster on XLA CPU)
-                                     # | xla (lax.conv); the same parameters, interchangeable.
+  m.cnn_conv = "auto"                # SmallCNN conv: auto (patches on CPU, xla elsewhere) | patches (shifted
+                                     # views + one matmul) | xla (lax.conv); the same parameters.
   m.image_patch = (16, 16)           # ImageViT patch (H, W): cpu camera 64x112 -> 28 tokens, depth 48x64 -> 12.
   m.image_vit_embed_norm = True      # ImageViT: LayerNorm on each embedded patch token.
   m.image_vit_out_norm = True        # ImageViT: BatchNorm on the output feature (see nn/backbones.py ImageViT).
   m.resnet_width = {"tiny": 8, "cpu": 16, "paper": 64}[size]  # Stem width; stages are 1x, 2x, 4x, 8x.
   m.resnet_frozen_stages = 2 if paper else 0  # Frozen: stem + layer1..layerK (reference freezes K=2).
-  # ResNet-18 conv: winograd (3x3 stride-1 convs by Winograd F(4x4 or 2x2, 3x3), the other 3x3 and 1x1 as
-  # patch matmuls, the stem's filter gradient a matmul: the faster form on XLA CPU) | xla (XLA's convolution);
-  # the same parameters.
-  m.resnet_conv = "winograd"
+  # ResNet-18 conv: auto (winograd on CPU, xla elsewhere: models/spec.py resolve_convs) | winograd (3x3
+  # stride-1 convs by Winograd F(4x4 or 2x2, 3x3), the other 3x3 and 1x1 as patch matmuls, the stem's filter
+  # gradient a matmul: the faster form on XLA CPU) | xla (XLA's convolution); the same parameters.
+  m.resnet_conv = "auto"
   # Transformer backbones (radar ViT, audio encoder).
   m.vit_dim = {"tiny": 16, "cpu": 64, "paper": 128}[size]     # Token width.
   m.vit_depth = {"tiny": 1, "cpu": 2, "paper": 6}[size]       # Blocks.

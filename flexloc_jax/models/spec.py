@@ -8,7 +8,9 @@ Shape letters: B samples, N nodes, M modalities, K tokens per slot, D token widt
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Optional, Sequence
+
+import jax
 
 from flexloc_jax.nn.backbones import CNN_CONVS, RESNET_CONVS, ResNet18, TransformerSpec
 from flexloc_jax.nn.transformer import TransformerEncoder
@@ -20,6 +22,18 @@ IMAGE_MODALITIES = ("camera", "depth")
 IMAGE_BACKBONES = ("resnet18", "cnn", "vit")
 CNN_NORMS = ("batch", "layer")
 COND_PREFIX = "cond_"  # Every pose network's module name starts with this (counted as conditioning params).
+
+
+def resolve_convs(cnn_conv: str, resnet_conv: str, backend: Optional[str] = None) -> tuple[str, str]:
+  """The (SmallCNN, ResNet) conv impls for `auto`: on XLA's CPU backend the matmul forms (XLA's CPU convolution
+  backward is the slow part of a step, docs/PERFORMANCE.md); on every other backend XLA's own convolution, the
+  accelerators' established fast path (nothing here has measured the matmul forms there). An explicit impl is
+  kept. `backend` defaults to jax's default backend."""
+  if "auto" in (cnn_conv, resnet_conv):
+    cpu = (backend or jax.default_backend()) == "cpu"
+    cnn_conv = ("patches" if cpu else "xla") if cnn_conv == "auto" else cnn_conv
+    resnet_conv = ("winograd" if cpu else "xla") if resnet_conv == "auto" else resnet_conv
+  return cnn_conv, resnet_conv
 
 
 def convs_skippable(image_backbone: str, cnn_conv: str, resnet_conv: str) -> bool:
@@ -43,7 +57,7 @@ class ModelSpec:
   cnn_widths: Sequence[int] = (16, 32, 64, 64)
   cnn_features: int = 128
   cnn_norm: str = "batch"            # SmallCNN's norm, which CLN modulates: 'batch' or 'layer'
-  cnn_conv: str = "patches"          # SmallCNN's convolution: 'patches' (one matmul) or 'xla' (same weights)
+  cnn_conv: str = "patches"          # SmallCNN's convolution, resolved: 'patches' (one matmul) or 'xla'
   image_patch: Sequence[int] = (16, 16)
   image_vit_embed_norm: bool = True
   image_vit_out_norm: bool = True
@@ -52,7 +66,7 @@ class ModelSpec:
   radar_hw: Sequence[int] = (256, 16)
   resnet_width: int = 64
   resnet_frozen_stages: int = 2
-  resnet_conv: str = "winograd"      # ResNet18's convolution: 'winograd' or 'xla' (same weights)
+  resnet_conv: str = "winograd"      # ResNet18's convolution, resolved: 'winograd' or 'xla' (same weights)
   vit: TransformerSpec = TransformerSpec()
   audio_pos_len: int = 65
   radar_patch: Sequence[int] = (16, 4)
@@ -130,8 +144,10 @@ class ModelSpec:
     _check(m.image_backbone in IMAGE_BACKBONES, "model.image_backbone", f"one of {IMAGE_BACKBONES}",
            m.image_backbone)
     _check(m.cnn_norm in CNN_NORMS, "model.cnn_norm", f"one of {CNN_NORMS}", m.cnn_norm)
-    _check(m.cnn_conv in CNN_CONVS, "model.cnn_conv", f"one of {CNN_CONVS}", m.cnn_conv)
-    _check(m.resnet_conv in RESNET_CONVS, "model.resnet_conv", f"one of {RESNET_CONVS}", m.resnet_conv)
+    _check(m.cnn_conv in CNN_CONVS + ("auto",), "model.cnn_conv", f"one of {CNN_CONVS + ('auto',)}", m.cnn_conv)
+    _check(m.resnet_conv in RESNET_CONVS + ("auto",), "model.resnet_conv", f"one of {RESNET_CONVS + ('auto',)}",
+           m.resnet_conv)
+    cnn_conv, resnet_conv = resolve_convs(m.cnn_conv, m.resnet_conv)
     if m.image_backbone == "vit":
       for name, hw in (("camera_hw", d.camera_hw), ("depth_hw", d.depth_hw)):
         if hw[0] % m.image_patch[0] or hw[1] % m.image_patch[1]:
@@ -147,11 +163,11 @@ class ModelSpec:
     return cls(name=m.name, conditioning=m.conditioning, modalities=tuple(d.modalities),
                image_backbone=m.image_backbone, image_patch=tuple(m.image_patch),
                cnn_widths=tuple(m.cnn_widths), cnn_features=int(m.cnn_features), cnn_norm=m.cnn_norm,
-               cnn_conv=m.cnn_conv, image_vit_embed_norm=bool(m.image_vit_embed_norm),
+               cnn_conv=cnn_conv, image_vit_embed_norm=bool(m.image_vit_embed_norm),
                image_vit_out_norm=bool(m.image_vit_out_norm), camera_hw=tuple(d.camera_hw),
                depth_hw=tuple(d.depth_hw), radar_hw=tuple(d.radar_hw), skip_dropped=bool(m.skip_dropped),
                resnet_width=m.resnet_width, resnet_frozen_stages=m.resnet_frozen_stages,
-               resnet_conv=m.resnet_conv, vit=vit, audio_pos_len=m.audio_pos_len, radar_patch=tuple(m.radar_patch),
+               resnet_conv=resnet_conv, vit=vit, audio_pos_len=m.audio_pos_len, radar_patch=tuple(m.radar_patch),
                audio_window=m.audio_window, audio_hop=m.audio_hop, adapter_hidden=m.adapter_hidden,
                token_dim=m.token_dim, fusion=fusion, num_kernels=m.num_kernels, kernel_size=m.kernel_size,
                hyper_hidden=tuple(m.hyper_hidden), pose_expand_hidden=m.pose_expand_hidden,

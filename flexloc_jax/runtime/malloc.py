@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import importlib.metadata
 import os
 import sys
 
@@ -49,14 +50,29 @@ def glibc():
     return None
 
 
+def accelerator_expected() -> bool:
+  """Whether jax will run on an accelerator, judged before it starts (tune() must run first): JAX_PLATFORMS
+  names a platform other than cpu, or it is unset and a jax GPU or TPU plugin is installed."""
+  platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
+  if platforms:
+    return platforms.split(",")[0].strip() != "cpu"
+  try:
+    names = {(d.metadata["Name"] or "").lower().replace("_", "-") for d in importlib.metadata.distributions()}
+  except Exception:  # a broken installation's metadata: assume the CPU, where the tuning is safe
+    return False
+  return any(n.startswith(("jax-cuda", "jax-rocm", "libtpu")) for n in names)
+
+
 def tune() -> bool:
-  """Applies the settings above once per process; returns whether they are in force."""
+  """Applies the settings above once per process when jax will run on the CPU (the step buffers they keep
+  mapped are host memory; an accelerator's are not); returns whether they are in force."""
   global _applied
   if _applied is not None:
     return _applied
   _applied = False
   libc = None
-  if os.environ.get("FLEXLOC_MALLOC", "") != "default" and "glibc.malloc" not in os.environ.get("GLIBC_TUNABLES", ""):
+  if (os.environ.get("FLEXLOC_MALLOC", "") != "default" and "glibc.malloc" not in os.environ.get("GLIBC_TUNABLES", "")
+      and not accelerator_expected()):
     libc = glibc()
   if libc is None:
     return False
