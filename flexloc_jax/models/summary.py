@@ -3,14 +3,18 @@
   >>> summarize(config)
   {'params': ..., 'trainable_params': ..., 'conditioning_params': ..., 'macs_per_sample': ..., ...}
 
-`macs_per_sample` = FLOPs / 2 of the compiled eval forward on ONE sample (all nodes and modalities present),
-as XLA's `cost_analysis()` counts them: a multiply-add is 2 FLOPs; a convolution counts only the taps that
-fall inside the input (zero padding is not multiplied, unlike layer-wise counters such as thop); each
-elementwise op (bias add, norm, activation) counts as one FLOP, i.e. half a MAC here.
+`macs_per_sample` is the model's dense arithmetic, the paper's convention, whatever convolution implementation
+the config runs: FLOPs / 2 of the compiled eval forward on ONE sample (all nodes and modalities present) with
+every convolution as XLA's direct convolution (`conv_impl='xla'`), as XLA's `cost_analysis()` counts them: a
+multiply-add is 2 FLOPs; a convolution counts only the taps that fall inside the input (zero padding is not
+multiplied, unlike layer-wise counters such as thop); each elementwise op (bias add, norm, activation) counts as
+one FLOP, i.e. half a MAC here. Winograd's transforms do fewer multiplies for the same result, so what the
+configured implementation executes is reported apart, as `executed_flops_per_sample` (for performance work).
 """
 from __future__ import annotations
 
 import jax
+import ml_collections
 
 from flexloc_jax import config as config_lib
 from flexloc_jax import models
@@ -37,6 +41,14 @@ def forward_flops(config, variables=None) -> float:
   return compiled_flops(forward, variables, inputs, pose, mask)
 
 
+def canonical_config(config) -> ml_collections.ConfigDict:
+  """`config` with every convolution as XLA's direct convolution: the same model and parameters, counted by
+  the direct-convolution convention."""
+  canonical = ml_collections.ConfigDict(config.to_dict())
+  canonical.model.cnn_conv = canonical.model.resnet_conv = "xla"
+  return canonical
+
+
 def summarize(config) -> dict:
   """Parameter counts (total, trainable, conditioning) and MACs/FLOPs per sample for `config`."""
   model = models.build_model(config)
@@ -44,7 +56,8 @@ def summarize(config) -> dict:
   variables = models.abstract_variables(model, config)
   params = variables["params"]
   trainable = models.frozen_mask(params, spec)
-  flops = forward_flops(config, variables)
+  flops = forward_flops(canonical_config(config), variables)
+  executed = forward_flops(config, variables)
   return {
       "conditioning": config_lib.variant_name(config),  # the variant (a conditioning, or late)
       "size": config.size,
@@ -54,4 +67,5 @@ def summarize(config) -> dict:
       "conditioning_params": models.count_params(params, models.is_conditioning),
       "macs_per_sample": int(round(flops / 2)),
       "flops_per_sample": int(round(flops)),
+      "executed_flops_per_sample": int(round(executed)),  # what the configured conv impls execute
   }
