@@ -97,6 +97,11 @@ def _model(variant: str, size: str) -> ml_collections.ConfigDict:
   m.image_vit_out_norm = True        # ImageViT: BatchNorm on the output feature (see nn/backbones.py ImageViT).
   m.resnet_width = {"tiny": 8, "cpu": 16, "paper": 64}[size]  # Stem width; stages are 1x, 2x, 4x, 8x.
   m.resnet_frozen_stages = 2 if paper else 0  # Frozen: stem + layer1..layerK (reference freezes K=2).
+  # Image backbones' BatchNorm batch statistics in training: per node (the reference runs each node's images
+  # through its backbone separately: statistics over one node's B samples, running statistics updated once per
+  # node) or over all B x N rows at once. Per node at paper size, as the reference; the other sizes keep the
+  # pooled statistics until the cpu-size comparison is measured (docs/FINDINGS.md).
+  m.batchnorm_per_node = paper
   # ResNet-18 conv: auto (winograd on CPU, xla elsewhere: models/spec.py resolve_convs) | winograd (3x3
   # stride-1 convs by Winograd F(4x4 or 2x2, 3x3), the other 3x3 and 1x1 as patch matmuls, the stem's filter
   # gradient a matmul: the faster form on XLA CPU) | xla (XLA's convolution); the same parameters.

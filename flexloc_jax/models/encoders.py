@@ -48,10 +48,11 @@ def make_backbone(spec: ModelSpec, modality: str) -> nn.Module:
     if spec.image_backbone == "vit":
       hw = spec.camera_hw if modality == "camera" else spec.depth_hw
       return ImageViT(dataclasses.replace(spec.vit, pos_len=_tokens(hw, spec.image_patch) + 1), spec.image_patch,
-                      embed_norm=spec.image_vit_embed_norm, out_norm=spec.image_vit_out_norm, name=name)
+                      embed_norm=spec.image_vit_embed_norm, out_norm=spec.image_vit_out_norm,
+                      bn_groups=spec.bn_groups, name=name)
     if spec.image_backbone == "cnn":
-      return SmallCNN(spec.cnn_widths, spec.cnn_features, spec.cnn_norm, spec.cnn_conv, name=name)
-    return ResNet18(spec.resnet_width, conv=spec.resnet_conv, name=name)
+      return SmallCNN(spec.cnn_widths, spec.cnn_features, spec.cnn_norm, spec.cnn_conv, spec.bn_groups, name=name)
+    return ResNet18(spec.resnet_width, conv=spec.resnet_conv, bn_groups=spec.bn_groups, name=name)
   if modality == "radar":
     # pos_len = patches + 1: 65 at the reference's 256x16 map and 16x4 patches.
     return RadarViT(dataclasses.replace(spec.vit, pos_len=_tokens(spec.radar_hw, spec.radar_patch) + 1),

@@ -84,6 +84,7 @@ class ModelSpec:
   cov_init_std_cm: float = 0.0
   late_mean_scale_cm: Sequence[float] = (400.0, 250.0, 600.0)
   skip_dropped: bool = True  # Skip (lax.cond) a modality's encoder when no sample of the batch has it.
+  bn_groups: int = 1  # Image backbones' BatchNorm statistics per node (N) or over all rows (1).
 
   @property
   def condconv(self) -> bool:
@@ -173,7 +174,8 @@ class ModelSpec:
                hyper_hidden=tuple(m.hyper_hidden), pose_expand_hidden=m.pose_expand_hidden,
                head_hidden=m.head_hidden or m.token_dim, mean_scale_cm=m.mean_scale_cm,
                cov_init_std_cm=float(m.cov_init_std_cm),
-               late_mean_scale_cm=tuple(float(v) for v in m.late_mean_scale_cm))
+               late_mean_scale_cm=tuple(float(v) for v in m.late_mean_scale_cm),
+               bn_groups=int(d.num_nodes) if m.batchnorm_per_node else 1)
 
 
 def _check(ok: bool, key: str, expected: str, got) -> None:

@@ -36,19 +36,21 @@ class BasicBlock(nn.Module):
   features: int
   stride: int = 1
   conv: str = "winograd"
+  bn_groups: int = 1  # BatchNorm statistics per group of rows (per node: BatchNorm.groups)
 
   @nn.compact
   def __call__(self, x, *, train: bool, cln_pairs=None, sample_weight=None):
     def norm(y, i):
       if cln_pairs is not None:
         return cond_norm(y, cln_pairs[i], num_axes=3)  # per sample over (H, W, C), scalar affine
-      return BatchNorm(name=f"bn{i + 1}")(y, train, sample_weight)
+      return BatchNorm(groups=self.bn_groups, name=f"bn{i + 1}")(y, train, sample_weight)
 
     y = nn.relu(norm(_conv(self.features, 3, self.stride, "conv1", self.conv)(x), 0))
     y = norm(_conv(self.features, 3, 1, "conv2", self.conv)(y), 1)
     if self.stride != 1 or x.shape[-1] != self.features:
       x = _conv(self.features, 1, self.stride, "downsample_conv", self.conv)(x)
-      x = BatchNorm(name="downsample_bn")(x, train, sample_weight)  # kept as BatchNorm under CLN, as the reference
+      # Kept as BatchNorm under CLN, as the reference.
+      x = BatchNorm(groups=self.bn_groups, name="downsample_bn")(x, train, sample_weight)
     return nn.relu(x + y)
 
 
@@ -65,20 +67,21 @@ class ResNet18(nn.Module):
   width: int = 64
   stage_sizes: Sequence[int] = (2, 2, 2, 2)
   conv: str = "winograd"
+  bn_groups: int = 1  # BatchNorm statistics per group of rows (per node: BatchNorm.groups)
 
   NUM_CLN_LAYERS = 16  # 8 blocks x (bn1, bn2)
 
   @nn.compact
   def __call__(self, x, *, train: bool, cln: Optional[jax.Array] = None, sample_weight=None):
     x = _conv(self.width, 7, 2, "conv1", self.conv)(x)              # (B, H/2, W/2, w)
-    x = nn.relu(BatchNorm(name="bn1")(x, train, sample_weight))
+    x = nn.relu(BatchNorm(groups=self.bn_groups, name="bn1")(x, train, sample_weight))
     x = max_pool(x, 3, 2, 1)                                        # (B, H/4, W/4, w)
     layer = 0
     for stage, blocks in enumerate(self.stage_sizes):
       for j in range(blocks):
         pairs = None if cln is None else (cln[:, layer], cln[:, layer + 1])
         layer += 2
-        x = BasicBlock(self.width * 2 ** stage, 2 if (j == 0 and stage > 0) else 1, self.conv,
+        x = BasicBlock(self.width * 2 ** stage, 2 if (j == 0 and stage > 0) else 1, self.conv, self.bn_groups,
                        name=f"layer{stage + 1}_{j}")(x, train=train, cln_pairs=pairs,
                                                      sample_weight=sample_weight)
     return jnp.mean(x, axis=(1, 2))                                  # (B, 8w)
@@ -101,6 +104,7 @@ class SmallCNN(nn.Module):
   features: int = 128
   norm: str = "batch"
   conv: str = "patches"  # CNN_CONVS: 'patches' is one matmul per conv, 'xla' XLA's convolution; the same weights
+  bn_groups: int = 1     # BatchNorm statistics per group of rows (per node: BatchNorm.groups)
 
   @nn.compact
   def __call__(self, x, *, train: bool, cln: Optional[jax.Array] = None, sample_weight=None):
@@ -109,7 +113,7 @@ class SmallCNN(nn.Module):
     for i, w in enumerate(self.widths):
       x = _conv(w, 3, 2, f"conv{i + 1}", self.conv)(x)
       if self.norm == "batch":
-        x = BatchNorm(name=f"bn{i + 1}")(x, train, sample_weight)
+        x = BatchNorm(groups=self.bn_groups, name=f"bn{i + 1}")(x, train, sample_weight)
       elif self.norm == "layer":
         x = layer_norm(x, num_axes=3)
       else:
@@ -221,12 +225,13 @@ class ImageViT(nn.Module):
   patch: Sequence[int] = (16, 16)
   embed_norm: bool = True
   out_norm: bool = True
+  bn_groups: int = 1  # out_bn's statistics per group of rows (per node: BatchNorm.groups)
 
   @nn.compact
   def __call__(self, x, *, train: bool, sample_weight=None, **kw):
     y = TokenBackbone(self.spec, input_norm=False, embed_norm=self.embed_norm, name="vit")(
         image_patches(x, self.patch), train=train, **kw)
-    return BatchNorm(name="out_bn")(y, train, sample_weight) if self.out_norm else y
+    return BatchNorm(groups=self.bn_groups, name="out_bn")(y, train, sample_weight) if self.out_norm else y
 
 
 class RadarViT(nn.Module):

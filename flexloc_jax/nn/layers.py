@@ -126,9 +126,15 @@ class BatchNorm(nn.Module):
   with momentum 0.1, as `torch.nn.BatchNorm2d` does; in eval it uses the running statistics. `sample_weight`
   (B,) excludes rows (masked / missing inputs) from the statistics, so their values cannot leak into the
   other samples' outputs. Parameters are `scale`/`bias`, statistics `mean`/`var` in `batch_stats`.
+
+  `groups` G > 1: the rows are G interleaved groups (row r belongs to group r % G: nodes folded into the batch
+  node-minor), each normalised with its own batch statistics, and the running statistics updated once per
+  group, group 0 first. That is what running each group through the layer in turn does: the reference runs
+  each node's images through its ResNet separately (docs/ARCHITECTURE.md, "BatchNorm in training").
   """
   momentum: float = 0.1  # PyTorch convention: new = (1 - m) * old + m * batch.
   eps: float = LN_EPS
+  groups: int = 1
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool, sample_weight: Optional[jax.Array] = None) -> jax.Array:
@@ -137,31 +143,43 @@ class BatchNorm(nn.Module):
     bias = self.param("bias", nn.initializers.zeros, (c,))
     ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
     ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
-    if train:
-      axes = tuple(range(x.ndim - 1))
-      if sample_weight is None:
-        w = jnp.ones(x.shape[:1] + (1,) * (x.ndim - 1), x.dtype)
-      else:
-        w = sample_weight.astype(x.dtype).reshape(x.shape[:1] + (1,) * (x.ndim - 1))
-      per_row = math.prod(x.shape[1:-1])
-      count = jnp.sum(w) * per_row
-      safe = jnp.maximum(count, 1.0)
-      # One pass over x (E[x^2] - E[x]^2, as flax's BatchNorm by default): both sums come from one read of x
-      # and, with the batch sharded, one all-reduce instead of two in sequence. Clamped at 0 against
-      # rounding; float32 keeps ~1e-7 * (mean/std)^2 relative error, small for conv activations.
-      mean = jnp.sum(w * x, axis=axes) / safe
-      var = jnp.maximum(jnp.sum(w * jnp.square(x), axis=axes) / safe - jnp.square(mean), 0.0)
-      has_rows = count > 0
-      if not self.is_initializing():
-        unbiased = var * count / jnp.maximum(count - 1.0, 1.0)
-        # An all-masked batch (a dropped modality) leaves the running statistics unchanged.
-        m = self.momentum
-        ra_mean.value = jnp.where(has_rows, (1 - m) * ra_mean.value + m * mean, ra_mean.value)
-        ra_var.value = jnp.where(has_rows, (1 - m) * ra_var.value + m * unbiased, ra_var.value)
-      # With no rows the batch statistics are 0/0; normalising by var = 0 would amplify every layer by
-      # 1/sqrt(eps) until it overflows. Those outputs are masked downstream, but must stay finite.
-      mean = jnp.where(has_rows, mean, ra_mean.value)
-      var = jnp.where(has_rows, var, ra_var.value)
-    else:
-      mean, var = ra_mean.value, ra_var.value
-    return (x - mean) * jax.lax.rsqrt(var + self.eps) * scale + bias
+    if not train:
+      return (x - ra_mean.value) * jax.lax.rsqrt(ra_var.value + self.eps) * scale + bias
+    g = self.groups
+    if x.shape[0] % g:
+      raise ValueError(f"BatchNorm: {x.shape[0]} rows do not divide into groups={g}")
+    w = jnp.ones(x.shape[:1], x.dtype) if sample_weight is None else sample_weight.astype(x.dtype)
+    # (R, ...) -> (R / G, G, ...): statistics over every axis but the group's and the channels'.
+    xg = x.reshape((-1, g) + x.shape[1:]) if g > 1 else x
+    wg = w.reshape((-1, g) + (1,) * (x.ndim - 1)) if g > 1 else w.reshape(x.shape[:1] + (1,) * (x.ndim - 1))
+    axes = (0,) + tuple(range(2, xg.ndim - 1)) if g > 1 else tuple(range(x.ndim - 1))
+    count = jnp.sum(wg, axis=axes) * math.prod(x.shape[1:-1])                 # (G, 1) or (1,)
+    safe = jnp.maximum(count, 1.0)
+    # One pass over x (E[x^2] - E[x]^2, as flax's BatchNorm by default): both sums come from one read of x
+    # and, with the batch sharded, one all-reduce instead of two in sequence. Clamped at 0 against
+    # rounding; float32 keeps ~1e-7 * (mean/std)^2 relative error, small for conv activations.
+    mean = jnp.sum(wg * xg, axis=axes) / safe                                # (G, C) or (C,)
+    var = jnp.maximum(jnp.sum(wg * jnp.square(xg), axis=axes) / safe - jnp.square(mean), 0.0)
+    has_rows = count > 0
+    r_mean, r_var = ra_mean.value, ra_var.value
+    # An all-masked batch or group (a dropped modality, a missing node) leaves the running statistics as
+    # they are. With no rows the batch statistics are 0/0; normalising by var = 0 would amplify every layer by
+    # 1/sqrt(eps) until it overflows. Those outputs are masked downstream, but must stay finite: they use the
+    # running statistics.
+    m = self.momentum
+    means, variances = [], []
+    for i in range(g):  # the groups in order, as separate forward passes would update them
+      mi, vi, ci, hi = (mean[i], var[i], count[i], has_rows[i]) if g > 1 else (mean, var, count, has_rows)
+      means.append(jnp.where(hi, mi, r_mean))
+      variances.append(jnp.where(hi, vi, r_var))
+      unbiased = vi * ci / jnp.maximum(ci - 1.0, 1.0)
+      r_mean = jnp.where(hi, (1 - m) * r_mean + m * mi, r_mean)
+      r_var = jnp.where(hi, (1 - m) * r_var + m * unbiased, r_var)
+    if not self.is_initializing():
+      ra_mean.value, ra_var.value = r_mean, r_var
+    if g == 1:
+      return (x - means[0]) * jax.lax.rsqrt(variances[0] + self.eps) * scale + bias
+    mean, var = jnp.stack(means), jnp.stack(variances)                          # (G, C)
+    bshape = (1, g) + (1,) * (x.ndim - 2) + (c,)
+    y = (xg - mean.reshape(bshape)) * jax.lax.rsqrt(var.reshape(bshape) + self.eps) * scale + bias
+    return y.reshape(x.shape)
