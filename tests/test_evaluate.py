@@ -8,12 +8,15 @@ import subprocess
 import sys
 
 import cv2
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
 from flexloc_jax import config as config_lib
-from flexloc_jax.eval import evaluate
+from flexloc_jax.data.batch import POSE_KEYS, host_inputs
+from flexloc_jax.eval import evaluate, metrics, runs
+from flexloc_jax.eval.predict import jit_eval_step, modality_subsets, roll_poses
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUTPUTS = ("report.md", "report.json", "cdf.png", "cdf.csv", "predictions.csv", "summary.json", "trajectory.png")
@@ -27,7 +30,7 @@ def test_error_stats_match_a_hand_computation():
   mean = np.array([[0.0, 0.0], [3.0, 4.0], [6.0, 8.0], [-5.0, 12.0]])   # errors 0, 5, 10, 13
   cov = np.tile(np.eye(2), (4, 1, 1))
   cov[3] = [[4.0, 0.0], [0.0, 9.0]]
-  s = evaluate.error_stats(evaluate.frame_metrics(mean, cov, target))
+  s = metrics.error_stats(metrics.frame_metrics(mean, cov, target))
   assert s["frames"] == 4
   assert s["mean_cm"] == pytest.approx((0 + 5 + 10 + 13) / 4)
   assert s["std_cm"] == pytest.approx(math.sqrt(((0 - 7) ** 2 + (5 - 7) ** 2 + (10 - 7) ** 2 + (13 - 7) ** 2) / 4))
@@ -44,39 +47,39 @@ def test_view_average_and_seed_aggregation():
   mean = np.array([[1.0, 0], [3.0, 0], [0, 2.0], [0, 4.0], [0, 6.0]])
   cov = np.tile(np.eye(2), (5, 1, 1))
   view = np.array([0, 0, 1, 1, 1])
-  s = evaluate.per_view_stats(evaluate.frame_metrics(mean, cov, target), view, ["a", "b"])
+  s = metrics.per_view_stats(metrics.frame_metrics(mean, cov, target), view, ["a", "b"])
   assert s["views"]["a"]["mean_cm"] == pytest.approx(2.0) and s["views"]["b"]["mean_cm"] == pytest.approx(4.0)
   assert s["view_average_cm"] == pytest.approx(3.0)      # mean of the view means ...
   assert s["overall"]["mean_cm"] == pytest.approx(16 / 5)  # ... not of the pooled frames
-  s2 = evaluate.per_view_stats(evaluate.frame_metrics(mean * 2, cov, target), view, ["a", "b"])
-  agg = evaluate.aggregate([s, s2])
+  s2 = metrics.per_view_stats(metrics.frame_metrics(mean * 2, cov, target), view, ["a", "b"])
+  agg = metrics.aggregate([s, s2])
   assert agg["views"]["a"]["mean_cm"]["mean"] == pytest.approx(3.0)
   assert agg["views"]["a"]["mean_cm"]["std"] == pytest.approx(math.sqrt(2.0))  # sample std of (2, 4)
   assert agg["view_average_cm"]["mean"] == pytest.approx(4.5)
-  assert evaluate.mean_std([7.0])["std"] is None
+  assert metrics.mean_std([7.0])["std"] is None
 
 
 def test_coverage_is_calibrated_on_samples_from_the_predicted_gaussians():
-  np.testing.assert_allclose(evaluate.COVERAGE_CHI2, chi2.ppf(evaluate.COVERAGE_P, 2), rtol=1e-9)
-  np.testing.assert_allclose(evaluate.COVERAGE_P, [0.682689492, 0.954499736], rtol=1e-8)
+  np.testing.assert_allclose(metrics.COVERAGE_CHI2, chi2.ppf(metrics.COVERAGE_P, 2), rtol=1e-9)
+  np.testing.assert_allclose(metrics.COVERAGE_P, [0.682689492, 0.954499736], rtol=1e-8)
   rng = np.random.default_rng(0)
   f = 40_000
   a = rng.normal(size=(f, 2, 2)) * rng.uniform(1, 40, (f, 1, 1))
   cov = a @ np.swapaxes(a, -1, -2) + 0.5 * np.eye(2)
   mean = rng.uniform(-200, 200, (f, 2))
   gt = mean + np.einsum("fij,fj->fi", np.linalg.cholesky(cov), rng.normal(size=(f, 2)))
-  s = evaluate.error_stats(evaluate.frame_metrics(mean, cov, gt))
+  s = metrics.error_stats(metrics.frame_metrics(mean, cov, gt))
   assert s["coverage_1sigma"] == pytest.approx(0.6827, abs=0.01)
   assert s["coverage_2sigma"] == pytest.approx(0.9545, abs=0.005)
   # An over-confident model (covariance / 4) covers far less.
-  s = evaluate.error_stats(evaluate.frame_metrics(mean, cov / 4, gt))
+  s = metrics.error_stats(metrics.frame_metrics(mean, cov / 4, gt))
   assert s["coverage_1sigma"] < 0.35
 
 
 def test_modality_subsets():
-  names = [n for n, _ in evaluate.modality_subsets(("camera", "depth", "audio", "radar"))]
+  names = [n for n, _ in modality_subsets(("camera", "depth", "audio", "radar"))]
   assert names == ["all", "camera only", "depth only", "audio only", "mmWave only", "all but camera"]
-  keep = dict(evaluate.modality_subsets(("camera", "depth", "audio", "radar")))
+  keep = dict(modality_subsets(("camera", "depth", "audio", "radar")))
   np.testing.assert_array_equal(keep["all but camera"], [False, True, True, True])
 
 
@@ -87,7 +90,7 @@ def test_load_config_restores_tuples_and_defaults(tmp_path):
   del saved["model"]["kernel_size"]         # A key added after the run: keeps its default.
   saved["model"]["retired_field"] = 1       # A key removed since: ignored.
   (tmp_path / "config.json").write_text(json.dumps(saved))
-  got = evaluate.load_config(str(tmp_path))
+  got = runs.load_config(str(tmp_path))
   assert got.model.token_dim == 48 and got.model.kernel_size == cfg.model.kernel_size
   assert isinstance(got.data.modalities, tuple) and isinstance(got.data.camera_hw, tuple)
   assert got.to_dict() == cfg.to_dict()
@@ -115,7 +118,7 @@ def tiny_data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(tiny_data):
   """Two trained workdirs (condconv, 2 seeds: 3 steps each, no pretraining) on the tiny dataset."""
-  from flexloc_jax.train import trainer as train
+  from flexloc_jax.train import trainer
   base, data = tiny_data
   workdirs = []
   for seed in (0, 1):
@@ -127,7 +130,7 @@ def trained(tiny_data):
     cfg.pretrain.enabled = False
     cfg.model.image_backbone = "cnn"  # evaluation is what is tested: the SmallCNN compiles fast
     workdir = str(base / f"condconv-s{seed}")
-    results = train.train_and_evaluate(cfg, workdir)
+    results = trainer.train_and_evaluate(cfg, workdir)
     assert np.isfinite(results["test"]["mean_dist_cm"]) and set(results["test_per_view"]) == {"test00", "test01"}
     workdirs.append(workdir)
   return base, data, workdirs
@@ -215,10 +218,10 @@ def test_bin_evaluate_errors(trained, tmp_path):
     with pytest.raises(ValueError, match=needle):
       evaluate.evaluate([str(bad)])
   # Workdirs of different variants are not aggregated.
-  runs = [evaluate.load_run(workdirs[0]), evaluate.load_run(workdirs[1])]
-  runs[1].config.model.num_kernels = 5
+  loaded = [runs.load_run(workdirs[0]), runs.load_run(workdirs[1])]
+  loaded[1].config.model.num_kernels = 5
   with pytest.raises(ValueError, match="config.model.num_kernels = 5 differs"):
-    evaluate.check_same_variant(runs)
+    runs.check_same_variant(loaded)
 
 
 def _untrained_late_workdir(workdir, data):
@@ -246,13 +249,13 @@ def test_a_model_without_batch_stats_restores_from_its_train_state(tmp_path):
   import jax
   from flexloc_jax import models
   from flexloc_jax.runtime import checkpointing
-  from flexloc_jax.train import trainer as train
+  from flexloc_jax.train.state import TrainState
   cfg = config_lib.get_config("cln", "tiny")
   cfg.model.image_backbone, cfg.model.cnn_norm = "cnn", "layer"
   model = models.build_model(cfg)
   variables = models.init_variables(model, jax.random.key(0), cfg)
   assert variables["batch_stats"] == {}
-  state = train.TrainState(np.int32(1), variables["params"], variables["batch_stats"], {})
+  state = TrainState(np.int32(1), variables["params"], variables["batch_stats"], {})
   workdir = str(tmp_path / "cln-cnn")
   os.makedirs(workdir)
   with open(os.path.join(workdir, "config.json"), "w") as fh:
@@ -260,7 +263,7 @@ def test_a_model_without_batch_stats_restores_from_its_train_state(tmp_path):
   ckpts = checkpointing.Checkpoints(workdir)
   ckpts.save(1, state.model_variables(), {"step": np.int32(1)}, {}, {"step": 1}, best=True)
   ckpts.close()
-  run = evaluate.load_run(workdir)
+  run = runs.load_run(workdir)
   assert run.step == 1 and run.variables["batch_stats"] == {}
   for x, y in zip(jax.tree.leaves(run.variables["params"]), jax.tree.leaves(variables["params"])):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -268,7 +271,7 @@ def test_a_model_without_batch_stats_restores_from_its_train_state(tmp_path):
 
 def test_late_fusion_evaluates_with_its_kalman_filter(trained):
   """The late-fusion baseline goes through the same evaluation; its headline is the Kalman filter."""
-  from flexloc_jax.train import trainer as train
+  from flexloc_jax.train import trainer
   base, data, _ = trained
   workdir = str(base / "late-init")
   cfg, model, variables = _untrained_late_workdir(workdir, data)
@@ -281,8 +284,8 @@ def test_late_fusion_evaluates_with_its_kalman_filter(trained):
   assert doc["headline"] == "kalman" and set(doc["aggregate"]) == {"frame", "kalman"}
   assert doc["variant"]["conditioning"] == "late"
   # bin/train's final stage gives the same numbers.
-  test = train.open_splits(cfg, data, ("test",))["test"]
-  results = evaluate.final_test(model, cfg, workdir, test, variables)
+  test = trainer.open_splits(cfg, data, ("test",))["test"]
+  results = evaluate.test_checkpoint(model, cfg, workdir, test, variables, jit_eval_step(model), None)
   run = doc["runs"][0]["estimators"]
   assert run["frame"]["view_average_cm"] == pytest.approx(np.mean(list(results["test_per_view"].values())), rel=1e-5)
   assert run["kalman"]["view_average_cm"] == pytest.approx(
@@ -292,7 +295,7 @@ def test_late_fusion_evaluates_with_its_kalman_filter(trained):
 @pytest.mark.slow
 def test_late_fusion_trains_and_evaluates(tiny_data):
   """configs/late.py through bin/train's function (with pretraining) and the same evaluation."""
-  from flexloc_jax.train import trainer as train
+  from flexloc_jax.train import trainer
   base, data = tiny_data
   cfg = config_lib.get_config("late", "tiny")
   cfg.data.root = data
@@ -300,7 +303,7 @@ def test_late_fusion_trains_and_evaluates(tiny_data):
   cfg.train.eval_every = 2
   cfg.pretrain.steps = 2
   workdir = str(base / "late")
-  results = train.train_and_evaluate(cfg, workdir)
+  results = trainer.train_and_evaluate(cfg, workdir)
   assert np.isfinite(results["test"]["mean_dist_cm"]) and np.isfinite(results["test_kalman"]["mean_dist_cm"])
   doc = evaluate.evaluate([workdir], with_summary=False)
   out = os.path.join(workdir, "eval")
@@ -315,35 +318,38 @@ def test_late_fusion_trains_and_evaluates(tiny_data):
   assert cv2.imread(os.path.join(out, "trajectory.png")) is not None
 
 
+def _to_device(batch):
+  return {k: jnp.asarray(v) for k, v in host_inputs(batch).items()}
+
+
 def test_rolled_poses_change_only_what_the_pose_conditions(tiny_data):
   """--pose=rolled gives node i the pose of node i+1 (numpy roll over the node axis) and nothing else; the
   unconditioned model's outputs are bit-identical under it, a pose-conditioned model's are not."""
   import jax
   from flexloc_jax import models
-  from flexloc_jax.train import trainer as train
   _, data = tiny_data
   cfg = config_lib.get_config("condconv", "tiny")
   cfg.data.root = data
-  split = evaluate.open_eval_split(cfg, "test")
+  split = runs.open_eval_split(cfg, "test")
   batch = split.get(np.arange(8))
-  rolled = evaluate.roll_poses(batch)
+  rolled = roll_poses(batch)
   n = batch["pose7"].shape[1]
   assert n == 3
-  for k in evaluate.POSE_KEYS:
+  for k in POSE_KEYS:
     for i in range(n):
       np.testing.assert_array_equal(rolled[k][:, i], batch[k][:, (i + 1) % n])
-  for k in set(batch) - set(evaluate.POSE_KEYS):
+  for k in set(batch) - set(POSE_KEYS):
     np.testing.assert_array_equal(rolled[k], batch[k])
   with pytest.raises(ValueError, match="at least 2"):
-    evaluate.roll_poses({k: v[:, :1] for k, v in batch.items() if k in evaluate.POSE_KEYS})
+    roll_poses({k: v[:, :1] for k, v in batch.items() if k in POSE_KEYS})
   keep = np.ones(4, bool)
   for cond, same in (("none", True), ("condconv", False)):
     cfg.model.conditioning = cond
     model = models.build_model(cfg)
     variables = models.init_variables(model, jax.random.key(0), cfg)
-    fn = evaluate.make_eval_fn(model)
-    a = fn(variables, train.to_device(batch), keep)["mean"]
-    b = fn(variables, train.to_device(rolled), keep)["mean"]
+    fn = jit_eval_step(model)
+    a = fn(variables, _to_device(batch), keep)["mean"]
+    b = fn(variables, _to_device(rolled), keep)["mean"]
     assert np.array_equal(np.asarray(a), np.asarray(b)) == same, cond
   with pytest.raises(ValueError, match="--pose=wrong"):
     evaluate.evaluate([data], pose="wrong")

@@ -106,7 +106,8 @@ def _batch(cfg, rng, b=2):
 
 def test_late_model_shares_backbone_layout_and_ignores_pose(tiny_late):
   cfg, model, variables = tiny_late
-  assert isinstance(model, late.LateFusion) and models.ModelSpec.from_config(cfg).conditioning == "late"
+  spec = models.ModelSpec.from_config(cfg)
+  assert isinstance(model, late.LateFusion) and spec.name == "late" and spec.conditioning == "none"
   early_cfg = config_lib.get_config("none", "tiny")
   early_model = models.build_model(early_cfg)
   early = jax.eval_shape(lambda: models.init_variables(early_model, jax.random.key(0), early_cfg))
@@ -133,7 +134,7 @@ def test_late_loss_matches_numpy_and_masked_inputs_do_not_leak(tiny_late):
   poisoned = dict(inputs, audio=inputs["audio"].at[0, 1].set(jnp.nan))  # Only in a masked slot.
   apply = jax.jit(lambda v, x, p, k: model.apply(v, x, p, k, train=False))
   out = apply(variables, poisoned, pose, mask)
-  loss, terms = models.training_loss(model.spec, out, batch, mask, weight, 0.05)
+  loss, terms = model.loss(out, batch, mask, weight, 0.05)
   mu, cov = np.asarray(out["local_mean"], np.float64), np.asarray(out["local_cov"], np.float64)
   rot, pos, target = (np.asarray(batch[k], np.float64) for k in ("node_rot", "node_pos", "target"))
   nll, mse = [], []
@@ -149,12 +150,12 @@ def test_late_loss_matches_numpy_and_masked_inputs_do_not_leak(tiny_late):
   assert np.isfinite(float(loss))
   np.testing.assert_allclose(float(loss), want, rtol=1e-4)
   np.testing.assert_allclose(float(terms["nll"]), np.mean(nll), rtol=1e-4)
-  mean, cov2 = models.global_gaussian(model.spec, out, batch, mask)
+  mean, cov2 = model.global_gaussian(out, batch, mask)
   assert mean.shape == (2, 2) and cov2.shape == (2, 2, 2) and np.all(np.isfinite(np.asarray(cov2)))
 
   def loss_fn(params):
     o = model.apply({**variables, "params": params}, poisoned, pose, mask, train=False)
-    return models.training_loss(model.spec, o, batch, mask, weight, 0.05)[0]
+    return model.loss(o, batch, mask, weight, 0.05)[0]
 
   grads = jax.jit(jax.grad(loss_fn))(variables["params"])
   assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))

@@ -224,8 +224,11 @@ def test_skipping_dropped_modalities_changes_nothing(cond, image_backbone):
   for skip in (True, False):
     cfg = config_lib.get_config(cond, "tiny")
     cfg.model.skip_dropped, cfg.model.image_backbone, cfg.model.image_patch = skip, image_backbone, (8, 8)
-    cfg.model.skip_dropped_convs = skip  # the conv path under cond too (the configs' default where no XLA conv runs)
+    # The conv path under cond too: the matmul conv impls, whose encoders are skippable (ModelSpec.skip_dropped_convs
+    # is derived from them), on any backend.
+    cfg.model.cnn_conv, cfg.model.resnet_conv = "patches", "winograd"
     model = models.build_model(cfg)
+    assert model.spec.skips("camera") == model.spec.skips("depth") == skip
     variables = models.init_variables(model, jax.random.key(0), cfg)
     inputs, pose, mask = _random_batch(cfg)
     mask = mask.at[:, :, 1].set(False).at[:, :, 2].set(False)  # depth and audio dropped for the whole batch
@@ -236,8 +239,8 @@ def test_skipping_dropped_modalities_changes_nothing(cond, image_backbone):
     def loss(p):
       out, upd = model.apply({**variables, "params": p}, inputs, pose, mask, train=True,
                              rngs={"dropout": jax.random.key(1)}, mutable=["batch_stats"])
-      value, _ = models.training_loss(model.spec, out, batch, mask, jnp.ones(B, bool), 0.05)
-      return value, (models.global_gaussian(model.spec, out, batch, mask), upd)
+      value, _ = model.loss(out, batch, mask, jnp.ones(B, bool), 0.05)
+      return value, (model.global_gaussian(out, batch, mask), upd)
 
     results.append(jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"]))
   for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1])):
@@ -326,7 +329,7 @@ def test_conv_patch_grad_matches_numpy(shape, kernel, stride):
   XLA's convolution at HIGHEST precision, the filter gradient against an explicit per-tap numpy sum, on the
   ResNet's kernel/stride pairs (7x7/2, 3x3/1, 1x1/2, 3x3/2) at odd sizes; and a Conv2d of each impl gives
   the same output from the same parameters."""
-  from flexloc_jax.nn.backbones import CONV_IMPLS, Conv2d, conv_patch_grad
+  from flexloc_jax.nn.convs import CONV_IMPLS, Conv2d, conv_patch_grad
   rng = np.random.default_rng(2)
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   w = jnp.asarray(rng.normal(size=(kernel, kernel, shape[-1], 5)), jnp.float32)
@@ -363,7 +366,7 @@ def test_winograd_conv_matches_numpy_and_xla(tile, shape):
   """winograd_conv: values against a float64 numpy direct convolution, both gradients against XLA's own
   convolution's (HIGHEST precision), on sizes that are and are not multiples of the tile (border tiles
   cropped), down to a 1x3 map."""
-  from flexloc_jax.nn.backbones import winograd_conv
+  from flexloc_jax.nn.convs import winograd_conv
   rng = np.random.default_rng(tile)
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   w = jnp.asarray(rng.normal(size=(3, 3, shape[-1], 5)), jnp.float32)
@@ -381,7 +384,7 @@ def test_winograd_conv_matches_numpy_and_xla(tile, shape):
 def test_winograd_conv_is_exact_in_float64():
   """In float64 the transforms' rounding vanishes: both tiles agree with the direct numpy convolution to
   ~1e-12, which only the right (A^T, G, B^T) matrices give."""
-  from flexloc_jax.nn.backbones import winograd_conv
+  from flexloc_jax.nn.convs import winograd_conv
   rng = np.random.default_rng(0)
   x, w = rng.normal(size=(2, 11, 9, 4)), rng.normal(size=(3, 3, 4, 3))
   with jax.enable_x64(True):
@@ -392,7 +395,7 @@ def test_winograd_conv_is_exact_in_float64():
 
 
 def test_winograd_conv_rejects_bad_tile_and_shapes():
-  from flexloc_jax.nn.backbones import winograd_conv
+  from flexloc_jax.nn.convs import winograd_conv
   x, w = jnp.zeros((1, 4, 4, 3)), jnp.zeros((3, 3, 3, 2))
   with pytest.raises(ValueError, match="winograd_conv: tile 3; expected one of"):
     winograd_conv(x, w, 3)
@@ -406,21 +409,21 @@ def test_conv2d_winograd_runs_winograd_only_for_3x3_stride_1(monkeypatch):
   """Conv2d(impl='winograd'): a 3x3 stride-1 conv of a shape winograd_tile gives a tile goes through
   winograd_conv at that tile; 3x3 stride-2 and 1x1 convs (and a map too small against its channels) are
   patch_conv's (no XLA convolution), a 7x7 conv conv_patch_grad's (XLA's forward convolution)."""
-  from flexloc_jax.nn import backbones
+  from flexloc_jax.nn import convs
   calls = []
-  real = backbones.winograd_conv
-  monkeypatch.setattr(backbones, "winograd_conv", lambda x, k, tile: calls.append(tile) or real(x, k, tile))
+  real = convs.winograd_conv
+  monkeypatch.setattr(convs, "winograd_conv", lambda x, k, tile: calls.append(tile) or real(x, k, tile))
 
   def run(k, stride, shape):
     calls.clear()
     x = jnp.asarray(np.random.default_rng(0).normal(size=shape), jnp.float32)
-    mdl = backbones.Conv2d(4, k, stride, "winograd")
+    mdl = convs.Conv2d(4, k, stride, "winograd")
     v = mdl.init(jax.random.key(0), x)
     assert ("conv_general_dilated" in str(jax.make_jaxpr(lambda x: mdl.apply(v, x))(x))) == (k > 3)
     np.testing.assert_allclose(mdl.apply(v, x), _lax_conv(x, v["params"]["kernel"], stride, (k - 1) // 2),
                                rtol=1e-4, atol=1e-4)
     return list(calls)
-  assert backbones.winograd_tile(2, 16, 16, 3) == 4 and backbones.winograd_tile(4, 9, 15, 512) == 0
+  assert convs.winograd_tile(2, 16, 16, 3) == 4 and convs.winograd_tile(4, 9, 15, 512) == 0
   assert run(3, 1, (2, 16, 16, 3))[0] == 4
   assert run(3, 1, (1, 4, 4, 3))[0] == 2   # 16 / 3 = 5.3: tile 2
   assert run(3, 2, (2, 16, 16, 3)) == [] and run(1, 1, (2, 16, 16, 3)) == [] and run(7, 2, (2, 16, 16, 3)) == []
@@ -432,7 +435,7 @@ def test_max_pool_matches_flax_and_numpy_gradient(shape):
   """max_pool: nn.max_pool's values (3x3/2 and 2x2/2, -inf padding); its gradient routes each output's
   cotangent to its window's maximum (a numpy loop over windows, continuous data: no ties), and at a tie
   it splits it between the tied inputs (the total is kept)."""
-  from flexloc_jax.nn.backbones import max_pool
+  from flexloc_jax.nn.convs import max_pool
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   for window, stride, pad in [(3, 2, 1), (2, 2, 0), (3, 1, 1)]:
@@ -463,7 +466,7 @@ def test_conv_patch_grad_with_the_batch_sharded_over_explicit_and_auto_meshes():
   code = """
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import AxisType, NamedSharding, PartitionSpec as P
-from flexloc_jax.nn.backbones import conv_patch_grad, winograd_conv
+from flexloc_jax.nn.convs import conv_patch_grad, winograd_conv
 rng = np.random.default_rng(0)
 x, w = rng.normal(size=(4, 9, 10, 3)).astype(np.float32), rng.normal(size=(3, 3, 3, 5)).astype(np.float32)
 for conv in (lambda x, w: conv_patch_grad(x, w, 2, 1), lambda x, w: winograd_conv(x, w, 4),
@@ -487,7 +490,7 @@ print('ok')
 def test_patch_conv_matches_lax_conv(shape, kernel, stride):
   """patch_conv (shifted views + one matmul) against XLA's own convolution, values and both gradients, on odd
   sizes, strides 1 and 2 and kernels 1, 3 and 5 with torch's symmetric padding."""
-  from flexloc_jax.nn.backbones import patch_conv
+  from flexloc_jax.nn.convs import patch_conv
   rng = np.random.default_rng(1)
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   w = jnp.asarray(rng.normal(size=(kernel, kernel, shape[-1], 6)), jnp.float32)
@@ -508,5 +511,5 @@ def test_patch_conv_matches_lax_conv(shape, kernel, stride):
 def test_unknown_conv_impl_is_a_config_error(key):
   cfg = config_lib.get_config("condconv", "tiny")
   cfg.model[key] = "nope"
-  with pytest.raises(ValueError, match=f"config.model.{key}: 'nope'; expected one of"):
+  with pytest.raises(ValueError, match=rf"config.model.{key}: expected one of \(.*\), got 'nope'"):
     models.ModelSpec.from_config(cfg)

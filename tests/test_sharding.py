@@ -1,11 +1,11 @@
-"""Data parallel training over devices and processes (flexloc_jax.sharding); run with `pytest -m distributed`.
+"""Data parallel training over devices and processes (flexloc_jax.runtime.sharding); run with `pytest -m distributed`.
 
 jax is initialised with one CPU device in the test process, so the multi-device checks run in child
 processes: fake CPU devices (XLA_FLAGS=--xla_force_host_platform_device_count=N), or several processes joined
 by jax.distributed over 127.0.0.1 with gloo CPU collectives. Each child is bounded by a timeout and killed
 when it overruns. The worker functions below are imported by those children from this file.
 
-Reference for every comparison: the plain single-device step (`jax.jit(train.make_train_step(...))`, no mesh,
+Reference for every comparison: the plain single-device step (`jax.jit(steps.make_train_step(...))`, no mesh,
 no shardings) on the same global batches.
 """
 import json
@@ -21,12 +21,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flexloc_jax.runtime import checkpointing
 from flexloc_jax import config as config_lib
 from flexloc_jax import models
-from flexloc_jax.runtime import sharding
-from flexloc_jax.train import trainer as train
 from flexloc_jax.data import pipeline
+from flexloc_jax.data.batch import FRAME_KEYS, host_inputs
+from flexloc_jax.eval.predict import jit_eval_step, predict
+from flexloc_jax.runtime import checkpointing, sharding
+from flexloc_jax.train import trainer
+from flexloc_jax.train.state import TrainState, make_optimizer
+from flexloc_jax.train.steps import jit_train_step, make_train_step
 
 pytestmark = pytest.mark.distributed
 
@@ -41,7 +44,7 @@ def tiny_root(tmp_path_factory):
   from flexloc_jax.sim import simulate
   root = str(tmp_path_factory.mktemp("sim") / "tiny")
   simulate.simulate_dataset(root, preset="tiny", seed=3, progress=False)
-  train.open_splits(_config(root), root)
+  trainer.open_splits(_config(root), root)
   return root
 
 
@@ -110,19 +113,19 @@ def _python(code: str):
 def _state(cfg):
   model = models.build_model(cfg)
   variables = models.init_variables(model, jax.random.key(cfg.seed), cfg)
-  tx = train.make_optimizer(cfg, variables["params"], model.spec)
-  state = train.TrainState(jnp.int32(0), variables["params"], variables["batch_stats"], tx.init(variables["params"]))
+  tx = make_optimizer(cfg, variables["params"], model.spec)
+  state = TrainState(jnp.int32(0), variables["params"], variables["batch_stats"], tx.init(variables["params"]))
   return model, tx, jax.device_get(state)
 
 
 def run_steps(root, steps, *, rules="replicated", batch_size=4, sharded=True):
   """`steps` train steps from the init on the first batches of the train iterator (seed 0).
 
-  sharded: the train.py path (mesh over all devices of all processes, this process reading its shard);
+  sharded: the trainer path (mesh over all devices of all processes, this process reading its shard);
   else the plain single-device step on the full global batches. Returns host results.
   """
   cfg = _config(root, rules, batch_size)
-  split = train.open_splits(cfg, root, ("train",))["train"]
+  split = trainer.open_splits(cfg, root, ("train",))["train"]
   model, tx, state = _state(cfg)
   rngs = [jax.random.fold_in(jax.random.key(cfg.seed), i) for i in range(steps)]
   out = {"loss": [], "frames": []}
@@ -132,12 +135,12 @@ def run_steps(root, steps, *, rules="replicated", batch_size=4, sharded=True):
     batch_sh = sharding.batch_sharding(mesh)
     index, count = sharding.process_shard(batch_sh, batch_size)
     it = pipeline.BatchIterator(split, batch_size, seed=cfg.seed, shard_index=index, shard_count=count)
-    step = train.jit_train_step(model, cfg, tx, state_sh, batch_sh)
+    step = jit_train_step(model, cfg, tx, state_sh, batch_sh)
     state = sharding.put_global(state, state_sh)
     for rng in rngs:
       host = next(it)
       out["frames"].append(host["frame"])
-      batch = sharding.shard_batch(train.host_inputs(host), batch_sh, batch_size)
+      batch = sharding.shard_batch(host_inputs(host), batch_sh, batch_size)
       assert all(s.data.shape[0] == batch_size // jax.device_count() for s in batch["pose7"].addressable_shards)
       state, metrics = step(state, batch, rng)
       out["loss"].append(float(sharding.to_host(metrics["loss"])))
@@ -147,11 +150,11 @@ def run_steps(root, steps, *, rules="replicated", batch_size=4, sharded=True):
     out["local_params"] = jax.tree.map(lambda x: np.asarray(x.addressable_data(0)), state.params)
   else:
     it = pipeline.BatchIterator(split, batch_size, seed=cfg.seed)
-    step = jax.jit(train.make_train_step(model, cfg, tx))
+    step = jax.jit(make_train_step(model, cfg, tx))
     for rng in rngs:
       host = next(it)
       out["frames"].append(host["frame"])
-      state, metrics = step(state, train.to_device(host), rng)
+      state, metrics = step(state, {k: jnp.asarray(v) for k, v in host_inputs(host).items()}, rng)
       out["loss"].append(float(metrics["loss"]))
   out["params"] = sharding.to_host(state.params)
   out["mu"] = sharding.to_host(_adam_mu(state.opt_state))
@@ -220,19 +223,19 @@ def worker_train_then_dump(root, workdir, num_steps, rules, out_path):
   """train_and_evaluate on every visible device, then this mesh's restore of the latest checkpoint and its
   validation predictions (the reference for the evaluation on another device count)."""
   cfg = _config(root, rules, num_steps=num_steps, eval_every=2, log_every=2)
-  results = train.train_and_evaluate(cfg, workdir)
+  results = trainer.train_and_evaluate(cfg, workdir)
   mesh = sharding.make_mesh(cfg)
   model, tx, state = _state(cfg)
   state_sh = sharding.state_shardings(state, mesh, cfg)
   target = sharding.abstract(state.model_variables(), state_sh.model_variables())
   variables, _, step = checkpointing.restore_model(workdir, target, which="latest")
   kernel = variables["params"]["fusion"]["ff_0"]["fc1"]["kernel"]
-  eval_step = train.jit_eval_step(model, state_sh.model_variables(), sharding.batch_sharding(mesh))
-  val = train.open_splits(cfg, root, ("val",))["val"]
-  pred = train.predict(eval_step, variables, val, cfg.train.eval_batch_size, mesh=mesh)
+  eval_step = jit_eval_step(model, state_sh.model_variables(), sharding.batch_sharding(mesh))
+  val = trainer.open_splits(cfg, root, ("val",))["val"]
+  frames, outs = predict(eval_step, variables, val, cfg.train.eval_batch_size, mesh=mesh)
   np.savez(out_path, step=step, devices=jax.device_count(), results_steps=results["steps"],
            kernel_spec=str(kernel.sharding.spec), kernel_shards=len({str(s.index) for s in kernel.addressable_shards}),
-           mean=pred["mean"], cov=pred["cov"], frame=pred["frame"],
+           mean=outs["all"]["mean"], cov=outs["all"]["cov"], frame=frames["frame"],
            **{f"params/{k}": v for k, v in _flat(sharding.to_host(variables["params"])).items()})
 
 
@@ -261,10 +264,13 @@ def test_mesh_from_config_and_start_up_errors():
 
 
 def test_bin_train_start_up_errors_are_one_line(tmp_path):
-  """Both errors come before any data or compute (the data root here does not even exist)."""
+  """Both errors come before any data is read or anything compiled: the data root here passes the preflight's
+  check (train/ val/ test/ exist) but its split directories are empty, so reading them would fail otherwise."""
+  root = tmp_path / "data"
+  for split in ("train", "val", "test"):
+    (root / split).mkdir(parents=True)
   cmd = [sys.executable, os.path.join(ROOT, "bin", "train"), f"--config={ROOT}/configs/cln.py:tiny",
-         f"--workdir={tmp_path / 'w'}", f"--config.data.root={tmp_path / 'none'}",
-         "--config.data.simulate_if_missing=False"]
+         f"--workdir={tmp_path / 'w'}", f"--config.data.root={root}", "--config.data.simulate_if_missing=False"]
   axis, divisible = _run([(cmd + ["--config.sharding.mesh_axes=('model',)"], _env(1)),
                           (cmd + ["--config.train.batch_size=6"], _env(4))], check=False)
   for (rc, _, err), text in ((axis, "error: config.sharding.mesh_axes: unknown mesh axis 'model'"),
@@ -342,11 +348,11 @@ def test_batch_iterator_process_shards_partition_the_global_batch(shuffle, drop_
 
 
 def test_cached_split_reads_only_requested_keys(tiny_root):
-  split = train.open_splits(_config(tiny_root), tiny_root, ("val",))["val"]
-  it = pipeline.BatchIterator(split, 8, shuffle=False, drop_remainder=False, keys=train.META_KEYS)
+  split = trainer.open_splits(_config(tiny_root), tiny_root, ("val",))["val"]
+  it = pipeline.BatchIterator(split, 8, shuffle=False, drop_remainder=False, keys=FRAME_KEYS)
   batch, ref = next(it), split.get(np.arange(8))
-  assert set(batch) == set(train.META_KEYS) | {"valid"}
-  for k in train.META_KEYS:
+  assert set(batch) == set(FRAME_KEYS) | {"valid"}
+  for k in FRAME_KEYS:
     np.testing.assert_array_equal(batch[k], ref[k])
 
 
@@ -369,7 +375,7 @@ def test_sharded_step_on_4_devices_matches_single_device(tiny_root, tmp_path):
 
 def test_two_processes_with_gloo_match_one_process(tiny_root, tmp_path):
   port = _free_port()
-  code = ("import jax, sys; from flexloc_jax import sharding; "
+  code = ("import jax, sys; from flexloc_jax.runtime import sharding; "
           f"sharding.initialize_distributed('127.0.0.1:{port}', 2, int(sys.argv[1])); "
           f"t.worker_process({tiny_root!r}, sys.argv[2])")
   paths = [str(tmp_path / f"p{i}.npz") for i in range(2)]
@@ -411,7 +417,7 @@ def test_bin_train_two_processes(tiny_root, tmp_path):
   assert sorted(os.listdir(os.path.join(two, "checkpoints"))) == ["2", "4"]
   assert not [f for f in os.listdir(two) if f.startswith(".write-probe")]
   cfg = _config(tiny_root, batch_size=4, num_steps=4, eval_every=2, log_every=2)
-  train.train_and_evaluate(cfg, one)
+  trainer.train_and_evaluate(cfg, one)
   model, tx, state = _state(cfg)
   abstract_opt = {"step": state.step, "opt_state": state.opt_state}
   res = {}
@@ -450,11 +456,11 @@ def test_checkpoint_train_on_4_evaluate_on_1_resume_on_2(tiny_root, tmp_path):
   for k, v in _flat(variables["params"]).items():
     np.testing.assert_array_equal(v, four_params[k], err_msg=k)  # bit-exact round trip
   assert {x.sharding.num_devices for x in jax.tree.leaves(variables)} == {1}
-  val = train.open_splits(cfg, tiny_root, ("val",))["val"]
-  pred = train.predict(jax.jit(train.make_eval_step(model)), variables, val, cfg.train.eval_batch_size)
-  np.testing.assert_array_equal(pred["frame"], z["frame"])
-  np.testing.assert_allclose(pred["mean"], z["mean"], rtol=1e-5, atol=1e-4)
-  np.testing.assert_allclose(pred["cov"], z["cov"], rtol=1e-4, atol=1e-3)
+  val = trainer.open_splits(cfg, tiny_root, ("val",))["val"]
+  frames, outs = predict(jit_eval_step(model), variables, val, cfg.train.eval_batch_size)
+  np.testing.assert_array_equal(frames["frame"], z["frame"])
+  np.testing.assert_allclose(outs["all"]["mean"], z["mean"], rtol=1e-5, atol=1e-4)
+  np.testing.assert_allclose(outs["all"]["cov"], z["cov"], rtol=1e-4, atol=1e-3)
   # Resume on 2 devices (replicated params this time) to step 6; equals 6 straight steps on 1 device.
   two = str(tmp_path / "two.npz")
   (_, _, err), = _run([(_python(f"t.worker_train_then_dump({tiny_root!r}, {workdir!r}, 6, 'replicated', "
@@ -463,7 +469,7 @@ def test_checkpoint_train_on_4_evaluate_on_1_resume_on_2(tiny_root, tmp_path):
   z2 = np.load(two)
   assert int(z2["devices"]) == 2 and int(z2["step"]) == 6 and int(z2["results_steps"]) == 6
   straight = str(tmp_path / "straight")
-  train.train_and_evaluate(_config(tiny_root, num_steps=6, eval_every=2, log_every=2), straight)
+  trainer.train_and_evaluate(_config(tiny_root, num_steps=6, eval_every=2, log_every=2), straight)
   _, tx, state = _state(cfg)
   res = {}
   for name, wd in (("resumed", workdir), ("straight", straight)):

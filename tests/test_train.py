@@ -9,10 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flexloc_jax.runtime import checkpointing
+import train_faults
 from flexloc_jax import config as config_lib
 from flexloc_jax import models
-from flexloc_jax.train import trainer as train
+from flexloc_jax.data.batch import host_inputs
+from flexloc_jax.runtime import checkpointing, sharding
+from flexloc_jax.train import pretrain, trainer
+from flexloc_jax.train.state import make_optimizer
+from flexloc_jax.train.steps import draw_modality_keep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -37,13 +41,13 @@ def _config(root, cond="condconv", **train_overrides):
 def _fixed_loss(cfg, variables, root):
   """Eval-mode loss (all modalities) over the first training frames: independent of dropout draws."""
   model = models.build_model(cfg)
-  split = train.open_splits(cfg, root, ("train",))["train"]
-  batch = train.to_device(split.get(np.arange(32)))
+  split = trainer.open_splits(cfg, root, ("train",))["train"]
+  batch = {k: jnp.asarray(v) for k, v in host_inputs(split.get(np.arange(32))).items()}
 
   def loss(variables, batch):  # jitted: an eager apply compiles each of the tiny ResNets' hundreds of ops
     outputs = model.apply(variables, {k: batch[k] for k in model.spec.modalities}, batch["pose7"],
                           batch["modality_mask"], train=False)
-    return models.training_loss(model.spec, outputs, batch, batch["modality_mask"], batch["valid"], 0.05)[0]
+    return model.loss(outputs, batch, batch["modality_mask"], batch["valid"], 0.05)[0]
 
   return float(jax.jit(loss)(variables, batch))
 
@@ -54,7 +58,7 @@ def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
   cfg.pretrain.cache_dir = str(tmp_path / "pretrain-cache")
   cfg.model.resnet_frozen_stages = 1
   workdir = str(tmp_path / "run")
-  results = train.train_and_evaluate(cfg, workdir)
+  results = trainer.train_and_evaluate(cfg, workdir)
   assert results["steps"] == 12 and np.isfinite(results["test"]["mean_dist_cm"])
   assert results["train_step_compilations"] == 1  # varying dropout draws and masks never retrace
   for name in ("config.json", "metrics.jsonl", "results.json"):
@@ -66,12 +70,12 @@ def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
   other = _config(tiny_root, num_steps=12, eval_every=6, log_every=3)
   other.pretrain.steps, other.pretrain.cache_dir, other.model.conditioning = 2, cfg.pretrain.cache_dir, "cln"
   other.model.resnet_frozen_stages = 1  # the key covers the whole model config (conditioning aside)
-  split = train.open_splits(other, tiny_root, ("train",))["train"]
-  again = train.pretrain_backbones(other, str(tmp_path / "other"), split)
+  split = trainer.open_splits(other, tiny_root, ("train",))["train"]
+  again = pretrain.pretrain_backbones(other, str(tmp_path / "other"), split, sharding.make_mesh(other))
   assert sorted(os.listdir(cfg.pretrain.cache_dir)) == cached and not os.path.exists(tmp_path / "other")
-  key = train._pretrain_key(cfg, 5, np.arange(4))
-  assert key == train._pretrain_key(config_lib.ml_collections.ConfigDict(cfg.to_dict()), 5, np.arange(4))
-  assert key != train._pretrain_key(cfg, 6, np.arange(4)) and key != train._pretrain_key(cfg, 5, np.arange(5))
+  key = pretrain._pretrain_key(cfg, 5, np.arange(4))
+  assert key == pretrain._pretrain_key(config_lib.ml_collections.ConfigDict(cfg.to_dict()), 5, np.arange(4))
+  assert key != pretrain._pretrain_key(cfg, 6, np.arange(4)) and key != pretrain._pretrain_key(cfg, 5, np.arange(5))
   assert sorted(os.listdir(os.path.join(workdir, "checkpoints"))) == ["12", "6"]
   rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
   assert {"train", "val"} <= {r["kind"] for r in rows}
@@ -106,13 +110,13 @@ def test_small_cnn_pretraining_loads_whole_into_a_cln_model(tiny_root, tmp_path,
     cfg = _config(tiny_root)
     cfg.model.conditioning, cfg.model.image_backbone, cfg.model.cnn_norm = cond, "cnn", cnn_norm
     cfg.pretrain.modalities, cfg.pretrain.steps, cfg.pretrain.cache_dir = ("camera",), 2, cache
-    split = train.open_splits(cfg, tiny_root, ("train",))["train"]
-    pre[cond] = train.pretrain_backbones(cfg, str(tmp_path / cond), split)["camera"]
+    split = trainer.open_splits(cfg, tiny_root, ("train",))["train"]
+    pre[cond] = pretrain.pretrain_backbones(cfg, str(tmp_path / cond), split, sharding.make_mesh(cfg))["camera"]
   assert len(os.listdir(cache)) == 1
   assert ("bn1" in pre["cln"]) == (cnn_norm == "batch")
   model = models.build_model(cfg)
   params = models.init_variables(model, jax.random.key(0), cfg)["params"]
-  merged = train.merge_pretrained(params["camera_backbone"], pre["cln"])  # no absent_ok: every leaf has a place
+  merged = pretrain.merge_pretrained(params["camera_backbone"], pre["cln"])  # no absent_ok: every leaf has a place
   np.testing.assert_array_equal(merged["conv1"]["kernel"], pre["none"]["conv1"]["kernel"])
 
 
@@ -125,12 +129,12 @@ def test_resume_is_exact(tiny_root, tmp_path):
   for cfg in (cfg1, cfg2):  # resuming is what is tested: the SmallCNN compiles in a fraction of the ResNet's time
     cfg.pretrain.enabled = False
     cfg.model.image_backbone = "cnn"
-  train.train_and_evaluate(cfg2, straight)
-  train.train_and_evaluate(cfg1, split_run)       # stop after k steps
-  train.train_and_evaluate(cfg2, split_run)       # the same command with 2k steps resumes at k
+  trainer.train_and_evaluate(cfg2, straight)
+  trainer.train_and_evaluate(cfg1, split_run)       # stop after k steps
+  trainer.train_and_evaluate(cfg2, split_run)       # the same command with 2k steps resumes at k
   model = models.build_model(cfg2)
   init = models.init_variables(model, jax.random.key(0), cfg2)
-  tx = train.make_optimizer(cfg2, init["params"], model.spec)
+  tx = make_optimizer(cfg2, init["params"], model.spec)
   abstract_opt = {"step": jnp.int32(0), "opt_state": tx.init(init["params"])}
   a = checkpointing.Checkpoints(straight)
   b = checkpointing.Checkpoints(split_run)
@@ -144,19 +148,20 @@ def test_resume_is_exact(tiny_root, tmp_path):
   b.close()
 
 
-def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_root, tmp_path):
-  cfg = _config(tiny_root, num_steps=8, eval_every=2, log_every=2, fault_nan_step=5)
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_root, tmp_path, monkeypatch):
+  train_faults.poison_target(monkeypatch, 5, train_faults.nan)  # a NaN target at step 5: a NaN loss
+  cfg = _config(tiny_root, num_steps=8, eval_every=2, log_every=2)
   cfg.pretrain.enabled = False
   cfg.model.image_backbone = "cnn"  # the guard is what is tested, not the backbone
   workdir = str(tmp_path / "nan")
-  with pytest.raises(FloatingPointError, match="step 5: non-finite loss"):
-    train.train_and_evaluate(cfg, workdir)
+  with pytest.raises(FloatingPointError, match=r"step 5: non-finite loss \(nan\)"):
+    trainer.train_and_evaluate(cfg, workdir)
   assert sorted(os.listdir(os.path.join(workdir, "checkpoints"))) == ["2", "4"]
 
 
 @pytest.mark.parametrize("rows", [1, 4000])
 def test_modality_dropout_draws_uniform_non_empty_subsets(rows):
-  keep = np.asarray(jax.jit(train.draw_modality_keep, static_argnums=(1, 2, 3))(jax.random.key(0), rows, 4, 0.5))
+  keep = np.asarray(jax.jit(draw_modality_keep, static_argnums=(1, 2, 3))(jax.random.key(0), rows, 4, 0.5))
   assert keep.shape == (rows, 4) and keep.any(axis=1).all()
   if rows > 1:
     codes = keep @ (1 << np.arange(4))
@@ -180,19 +185,19 @@ def test_merge_pretrained_keeps_extra_model_layers():
   """A pretrained backbone replaces only the leaves it has (cross_attention's extra layers stay)."""
   target = {"enc": {"attn_0": {"k": np.zeros(2)}, "cond_xattn_0": {"k": np.ones(3)}}, "pos": np.zeros((1, 4))}
   pre = {"enc": {"attn_0": {"k": np.full(2, 7.0)}}, "pos": np.full((1, 4), 2.0)}
-  out = train.merge_pretrained(target, pre)
+  out = pretrain.merge_pretrained(target, pre)
   np.testing.assert_array_equal(out["enc"]["attn_0"]["k"], [7.0, 7.0])
   np.testing.assert_array_equal(out["enc"]["cond_xattn_0"]["k"], [1.0, 1.0, 1.0])
   np.testing.assert_array_equal(out["pos"], np.full((1, 4), 2.0))
   with pytest.raises(ValueError, match="'pos' has shape"):
-    train.merge_pretrained(target, {"pos": np.zeros(3)})
+    pretrain.merge_pretrained(target, {"pos": np.zeros(3)})
   # Under CLN the image backbones' BatchNorms are conditional norms without parameters: their pretrained
   # affines may be dropped, nothing else.
   pre_bn = {"conv1": {"kernel": np.ones(2)}, "bn1": {"scale": np.ones(2)}}
-  out = train.merge_pretrained({"conv1": {"kernel": np.zeros(2)}}, pre_bn, lambda k: k.startswith("bn"))
+  out = pretrain.merge_pretrained({"conv1": {"kernel": np.zeros(2)}}, pre_bn, lambda k: k.startswith("bn"))
   assert sorted(out) == ["conv1"] and out["conv1"]["kernel"][0] == 1.0
   with pytest.raises(ValueError, match="'bn1' is not in the model"):
-    train.merge_pretrained({"conv1": {"kernel": np.zeros(2)}}, pre_bn)
+    pretrain.merge_pretrained({"conv1": {"kernel": np.zeros(2)}}, pre_bn)
 
 
 def test_shared_pretraining_waits_for_a_live_holder_and_takes_over_a_dead_one(tmp_path):
@@ -203,7 +208,7 @@ def test_shared_pretraining_waits_for_a_live_holder_and_takes_over_a_dead_one(tm
   with open(f"{path}.lock", "w") as fh:
     fh.write(str(os.getppid()))
   threading.Timer(0.3, lambda: open(path, "wb").write(b"x")).start()
-  release = train._claim_pretraining(path, poll_s=0.05)
+  release = pretrain._claim_pretraining(path, poll_s=0.05)
   assert os.path.exists(path) and os.path.exists(f"{path}.lock")  # not ours: left alone
   release()
   assert os.path.exists(f"{path}.lock")
@@ -213,7 +218,7 @@ def test_shared_pretraining_waits_for_a_live_holder_and_takes_over_a_dead_one(tm
   dead.wait()
   with open(f"{path}.lock", "w") as fh:
     fh.write(str(dead.pid))
-  release = train._claim_pretraining(path, poll_s=0.05)
+  release = pretrain._claim_pretraining(path, poll_s=0.05)
   assert open(f"{path}.lock").read() == str(os.getpid())
   release()
   assert not os.path.exists(f"{path}.lock")
@@ -229,7 +234,7 @@ def test_cln_lr_scale_scales_only_the_pose_expand_updates():
   steps = {}
   for scale in (1.0, 7.0):
     cfg.train.cln_lr_scale = scale
-    tx = train.make_optimizer(cfg, params, model.spec)
+    tx = make_optimizer(cfg, params, model.spec)
     steps[scale], _ = tx.update(grads, tx.init(params), params)
   expand = models.pose_expand_mask(params)
   assert any(jax.tree.leaves(expand)) and not all(jax.tree.leaves(expand))
@@ -242,4 +247,4 @@ def test_cln_lr_scale_scales_only_the_pose_expand_updates():
     np.testing.assert_allclose(u7, want * (7.0 if is_expand else 1.0), rtol=1e-5)
   cfg.train.cln_lr_scale = 0.0
   with pytest.raises(ValueError, match="cln_lr_scale"):
-    train.make_optimizer(cfg, params, model.spec)
+    make_optimizer(cfg, params, model.spec)

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -18,10 +19,14 @@ import pytest
 
 from flexloc_jax import models
 from flexloc_jax.runtime import checkpointing
-from flexloc_jax.train import trainer as train
 from flexloc_jax import config as config_lib
+from flexloc_jax.train import trainer
+from flexloc_jax.train.state import make_optimizer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# bin/train with a SIGKILL inside one checkpoint save (train_kill_in_save.py; the library has no such hook).
+KILL_IN_SAVE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train_kill_in_save.py")
+KILL_IN_SAVE_ENV = "FLEXLOC_TEST_KILL_IN_SAVE"
 STEPS, EVAL_EVERY = 8, 2
 
 
@@ -51,15 +56,23 @@ def make_config(root: str, **train_overrides):
   return cfg
 
 
-def train_cmd(workdir: str, root: str, **train_overrides) -> list:
-  return ([sys.executable, os.path.join(ROOT, "bin", "train"), f"--config={ROOT}/configs/condconv.py:tiny",
+def train_cmd(workdir: str, root: str, *, kill_in_save: Optional[str] = None, **train_overrides) -> list:
+  """bin/train's command line; with `kill_in_save` ("STEP:PHASE") the wrapper that runs bin/train and SIGKILLs
+  it inside that checkpoint save (give the process `env(kill_in_save)` too)."""
+  program = KILL_IN_SAVE if kill_in_save else os.path.join(ROOT, "bin", "train")
+  return ([sys.executable, program, f"--config={ROOT}/configs/condconv.py:tiny",
            f"--workdir={workdir}"] + [f"--config.{k}={v}" for k, v in overrides(root, **train_overrides).items()])
 
 
-def env() -> dict:
+def env(kill_in_save: Optional[str] = None) -> dict:
   """The subprocesses' environment: one XLA host device, as in this (the reference's) process, so that
-  bin/train and in-process runs execute the same program (bin/train would otherwise use one per core)."""
-  return dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+  bin/train and in-process runs execute the same program (bin/train would otherwise use one per core).
+  `kill_in_save`: "STEP:PHASE" for train_kill_in_save.py."""
+  out = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+  out.pop(KILL_IN_SAVE_ENV, None)
+  if kill_in_save:
+    out[KILL_IN_SAVE_ENV] = kill_in_save
+  return out
 
 
 class Train:
@@ -117,15 +130,18 @@ class Train:
     return "\n".join(line for _, line in self.lines)
 
 
-def run_train(workdir: str, root: str, timeout: float = 300.0, **train_overrides) -> subprocess.CompletedProcess:
-  return subprocess.run(train_cmd(workdir, root, **train_overrides), capture_output=True, text=True, env=env(),
-                        timeout=timeout)
+def run_train(workdir: str, root: str, timeout: float = 300.0, *, kill_in_save: Optional[str] = None,
+              **train_overrides) -> subprocess.CompletedProcess:
+  """bin/train to the end; with `kill_in_save` ("STEP:PHASE") SIGKILLed once per workdir inside that save
+  (train_kill_in_save.py; the same command again then resumes)."""
+  return subprocess.run(train_cmd(workdir, root, kill_in_save=kill_in_save, **train_overrides), capture_output=True,
+                        text=True, env=env(kill_in_save), timeout=timeout)
 
 
 def abstract_targets(cfg):
   model = models.build_model(cfg)
   init = models.init_variables(model, jax.random.key(cfg.seed), cfg)
-  tx = train.make_optimizer(cfg, init["params"], model.spec)
+  tx = make_optimizer(cfg, init["params"], model.spec)
   return init, {"step": jnp.int32(0), "opt_state": tx.init(init["params"])}
 
 
@@ -157,7 +173,7 @@ def assert_same_state(a_workdir: str, b_workdir: str, cfg) -> None:
 def reference(tiny_root, tmp_path_factory):
   """An uninterrupted run of the suite's config (in-process); its workdir is read-only for the tests."""
   workdir = str(tmp_path_factory.mktemp("rel-ref") / "run")
-  train.train_and_evaluate(make_config(tiny_root), workdir)
+  trainer.train_and_evaluate(make_config(tiny_root), workdir)
   return workdir
 
 

@@ -15,7 +15,7 @@ from relhelp import (EVAL_EVERY, STEPS, Train, assert_same_state, latest_state, 
                       train_cmd)
 from flexloc_jax.runtime import checkpointing
 from flexloc_jax.runtime import interrupt
-from flexloc_jax.train import trainer as train
+from flexloc_jax.train import trainer
 
 
 def _ckpt_dir(workdir):
@@ -34,8 +34,8 @@ def test_kill9_during_checkpoint_write_then_same_command_resumes(tiny_root, refe
   if phase == "manifest" and not os.environ.get("FLEXLOC_RELIABILITY_FULL"):
     pytest.skip("covered by the slow sweep (set FLEXLOC_RELIABILITY_FULL=1 to run here)")
   workdir = str(tmp_path / "run")
-  hook = {"fault_kill_in_save_step": 4, "fault_kill_in_save_phase": phase}
-  first = run_train(workdir, tiny_root, **hook)
+  kill = f"4:{phase}"  # SIGKILL inside step 4's save (train_kill_in_save.py), once per workdir
+  first = run_train(workdir, tiny_root, kill_in_save=kill)
   assert first.returncode == -signal.SIGKILL, first.stderr[-2000:]
   names = sorted(os.listdir(_ckpt_dir(workdir)))
   # Killed inside the write of step 4: a temporary directory (write) or a step without a manifest.
@@ -43,7 +43,7 @@ def test_kill9_during_checkpoint_write_then_same_command_resumes(tiny_root, refe
       n.startswith("4.orbax-checkpoint-tmp") for n in names), names
   assert checkpointing.intact_steps(_ckpt_dir(workdir)) == [2]
   _assert_nothing_partial_is_used(workdir)
-  again = run_train(workdir, tiny_root, **hook)  # the very same command; the hook fires once per workdir
+  again = run_train(workdir, tiny_root, kill_in_save=kill)  # the very same command; the kill fires once per workdir
   assert again.returncode == 0, again.stderr[-3000:]
   assert "resume: " in again.stderr and "from step 2" in again.stderr
   assert re.search(r"checkpoint: .*(partial write of a killed process|has no MANIFEST)", again.stderr)
@@ -68,7 +68,7 @@ def test_sigterm_saves_a_checkpoint_and_exits_zero(tiny_root, reference, tmp_pat
   assert int(opt["step"]) == step and (meta.get("interrupted") == "SIGTERM" or step % EVAL_EVERY == 0), meta
   assert not os.path.exists(os.path.join(workdir, "results.json"))  # stopped before the test stage
   # The same command resumes from the signalled checkpoint and ends where the uninterrupted run did.
-  train.train_and_evaluate(make_config(tiny_root), workdir)
+  trainer.train_and_evaluate(make_config(tiny_root), workdir)
   assert_same_state(reference, workdir, make_config(tiny_root))
 
 
@@ -89,14 +89,14 @@ def test_sigint_in_process_saves_and_raises_interrupted(tiny_root, reference, tm
   sender.start()
   try:
     with pytest.raises(interrupt.Interrupted, match=r"SIGINT received: checkpoint saved at step (\d+)") as e:
-      train.train_and_evaluate(make_config(tiny_root), workdir)
+      trainer.train_and_evaluate(make_config(tiny_root), workdir)
   finally:
     stop.set()
     sender.join()
   step = int(re.search(r"step (\d+)", str(e.value)).group(1))
   assert EVAL_EVERY <= step < STEPS and checkpointing.intact_steps(_ckpt_dir(workdir))[0] == step
   assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored afterwards
-  train.train_and_evaluate(make_config(tiny_root), workdir)
+  trainer.train_and_evaluate(make_config(tiny_root), workdir)
   assert_same_state(reference, workdir, make_config(tiny_root))
 
 

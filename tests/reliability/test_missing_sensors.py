@@ -12,7 +12,7 @@ import numpy as np
 from relhelp import make_config
 from flexloc_jax import models
 from flexloc_jax.eval import evaluate
-from flexloc_jax.train import trainer as train
+from flexloc_jax.train import trainer
 
 
 def test_masked_inputs_do_not_reach_the_output(tiny_root):
@@ -20,7 +20,7 @@ def test_masked_inputs_do_not_reach_the_output(tiny_root):
   cfg = make_config(tiny_root)
   model = models.build_model(cfg)
   variables = models.init_variables(model, jax.random.key(0), cfg)
-  split = train.open_splits(cfg, tiny_root, ("val",))["val"]
+  split = trainer.open_splits(cfg, tiny_root, ("val",))["val"]
   batch = split.get(np.arange(8))
   mask = batch["modality_mask"].copy()
   mask[:, 1, 3] = False             # radar of node 2 missing

@@ -1,6 +1,6 @@
-"""Numerical faults (NaN/inf loss, exploding gradients, injected through config test hooks) stop training with a
-clear message and leave the last good checkpoint the latest; gradient clipping; config faults get one line
-before any compute."""
+"""Numerical faults (NaN/inf loss, exploding gradients, injected from the test side: a poisoned batch target at one
+step, or a train.max_grad_norm every gradient exceeds) stop training with a clear message and leave the last good
+checkpoint the latest; gradient clipping; config faults get one line before any compute."""
 from __future__ import annotations
 
 import os
@@ -14,33 +14,41 @@ import numpy as np
 import optax
 import pytest
 
+import train_faults
 from relhelp import ROOT, env, latest_state, make_config, train_cmd
 from flexloc_jax import models
 from flexloc_jax.runtime import checkpointing
-from flexloc_jax.train import trainer as train
+from flexloc_jax.train import trainer
+from flexloc_jax.train.state import make_optimizer
 
 
-@pytest.mark.parametrize("hook, stop_step, needle", [
+@pytest.mark.parametrize("poison, stop_step, needle", [
     # slow: tests/test_train.py::test_nan_loss_stops_and_keeps_last_good_checkpoint covers a NaN loss by default.
-    pytest.param({"fault_nan_step": 5}, 5, "step 5: non-finite loss (nan)", marks=pytest.mark.slow),
-    ({"fault_grad_scale_step": 3}, 3, "step 3: exploding gradients (global norm"),
-])
-def test_numerical_fault_stops_and_keeps_last_good_checkpoint(tiny_root, reference, tmp_path, hook, stop_step,
-                                                               needle):
+    pytest.param(train_faults.nan, 5, "step 5: non-finite loss (nan)", marks=pytest.mark.slow),
+    # A target 1e3 times out of range: a huge but finite loss, and a gradient norm far above max_grad_norm.
+    (train_faults.scaled(1e3), 3, "step 3: exploding gradients (global norm"),
+], ids=["nan", "explode"])
+def test_numerical_fault_stops_and_keeps_last_good_checkpoint(tiny_root, reference, tmp_path, monkeypatch, poison,
+                                                               stop_step, needle):
   workdir = str(tmp_path / "run")
-  cfg = make_config(tiny_root, **hook)
+  cfg = make_config(tiny_root)
+  train_faults.poison_target(monkeypatch, stop_step, poison)
   with pytest.raises(FloatingPointError) as e:
-    train.train_and_evaluate(cfg, workdir)
+    trainer.train_and_evaluate(cfg, workdir)
   msg = str(e.value)
   good = stop_step - stop_step % 2
   assert needle in msg and f"the last good checkpoint (step {good}) is kept" in msg and "\n" not in msg
   ckpt = os.path.join(workdir, "checkpoints")
   assert checkpointing.intact_steps(ckpt) == sorted(range(2, good + 1, 2), reverse=True)[:2]
   assert sorted(os.listdir(ckpt)) == sorted(str(s) for s in checkpointing.intact_steps(ckpt))  # nothing partial
-  # The kept checkpoint is the good state: equal to the reference run's state at that step.
+  # The kept checkpoint is the good state: equal to the reference run's state at that step. The reference runs
+  # the same (patched) step program, whose fault at stop_step it never reaches: a differently compiled but equal
+  # program moves the parameters whose gradient is pure roundoff (the CondConv hypernetworks' bias_head, which a
+  # LayerNorm cancels) by ~+-lr per step in other directions (measured: up to 4 lr after 2 steps; see
+  # tests/test_sharding.py compare_training).
   ref_cfg = make_config(tiny_root, num_steps=good)
   ref = str(tmp_path / "ref")
-  train.train_and_evaluate(ref_cfg, ref)
+  trainer.train_and_evaluate(ref_cfg, ref)
   ma, oa, _, _ = latest_state(workdir, cfg)
   mb, ob, _, _ = latest_state(ref, cfg)
   assert int(oa["step"]) == int(ob["step"]) == good
@@ -50,12 +58,12 @@ def test_numerical_fault_stops_and_keeps_last_good_checkpoint(tiny_root, referen
 
 @pytest.mark.slow  # the same stop in-process is in the default suite; this adds bin/train's exit line
 def test_bin_train_numerical_fault_is_one_line_exit_1(tiny_root, tmp_path):
-  # The same hook value as above, so the compiled step is shared through the persistent XLA cache.
-  out = subprocess.run(train_cmd(str(tmp_path / "run"), tiny_root, fault_grad_scale_step=3), capture_output=True,
+  # A gradient-norm limit every gradient exceeds: the very first step explodes (a real user path, no hook).
+  out = subprocess.run(train_cmd(str(tmp_path / "run"), tiny_root, max_grad_norm=1e-9), capture_output=True,
                        text=True, env=env(), timeout=300)
   assert out.returncode == 1
   last = out.stderr.strip().splitlines()[-1]
-  assert last.startswith("error: step 3: exploding gradients") and "max_grad_norm" in last
+  assert last.startswith("error: step 0: exploding gradients") and "max_grad_norm 1e-09" in last
 
 
 def test_gradient_clipping_in_config_clips_the_global_norm():
@@ -68,7 +76,7 @@ def test_gradient_clipping_in_config_clips_the_global_norm():
   norms = {}
   for clip in (0.0, 2.0):
     cfg.train.grad_clip_norm = clip
-    tx = train.make_optimizer(cfg, params, model.spec)
+    tx = make_optimizer(cfg, params, model.spec)
     _, state = tx.update(grads, tx.init(params), params)
     adam = [s for s in jax.tree.leaves(state, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
             if isinstance(s, optax.ScaleByAdamState)]
@@ -90,9 +98,9 @@ def test_gradient_clipping_in_config_clips_the_global_norm():
     ("train.log_every", 0, "config.train.log_every: expected >= 1"),
     ("train.keep_checkpoints", 0, "config.train.keep_checkpoints: expected >= 1"),
     ("train.learning_rate", float("nan"), "config.train.learning_rate: expected a finite value > 0"),
-    ("train.fault_kill_in_save_phase", "later", "config.train.fault_kill_in_save_phase"),
     ("pretrain.modalities", ("lidar",), "config.pretrain.modalities: expected modalities among config.data.modalities"),
-    ("data.modalities", ("camera", "sonar"), "config.data.modalities: unknown ['sonar']"),
+    ("data.modalities", ("camera", "sonar"), "config.data.modalities: expected names from ('camera', 'depth', "
+     "'audio', 'radar'), got ('camera', 'sonar')"),
     ("data.root", "/nonexistent/flexloc-data", "config.data.root: /nonexistent/flexloc-data does not exist"),
 ])
 def test_config_fault_is_one_line_before_any_compute(tiny_root, tmp_path, key, value, needle):
@@ -105,7 +113,7 @@ def test_config_fault_is_one_line_before_any_compute(tiny_root, tmp_path, key, v
   workdir = str(tmp_path / "run")
   t0 = time.monotonic()
   with pytest.raises((ValueError, OSError)) as e:
-    train.train_and_evaluate(cfg, workdir)
+    trainer.train_and_evaluate(cfg, workdir)
   assert needle in str(e.value) and "\n" not in str(e.value), str(e.value)
   assert time.monotonic() - t0 < 5  # no compile, no data
   assert not os.path.exists(workdir)  # refused before the workdir is even created

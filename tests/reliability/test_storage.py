@@ -13,7 +13,7 @@ import pytest
 from relhelp import ROOT, assert_same_state, env, make_config, train_cmd
 from flexloc_jax import models
 from flexloc_jax.runtime import checkpointing
-from flexloc_jax.train import trainer as train
+from flexloc_jax.train import preflight, trainer
 
 
 def _unshare_ok() -> bool:
@@ -60,10 +60,10 @@ def test_full_disk_simulated_without_tmpfs(tiny_root, tmp_path, monkeypatch):
     def __init__(self, st):
       self.f_frsize, self.f_bavail = st.f_frsize, (2 << 20) // st.f_frsize
 
-  monkeypatch.setattr(train.os, "statvfs", lambda p: Tiny(real(p)))
+  monkeypatch.setattr(preflight.os, "statvfs", lambda p: Tiny(real(p)))
   workdir = str(tmp_path / "run")
   with pytest.raises(OSError, match=r"MiB free, but checkpoints need about") as e:
-    train.train_and_evaluate(make_config(tiny_root), workdir)
+    trainer.train_and_evaluate(make_config(tiny_root), workdir)
   assert "\n" not in str(e.value)
   assert not os.path.exists(os.path.join(workdir, "checkpoints", "2")) and not os.path.exists(
       os.path.join(workdir, "metrics.jsonl"))
@@ -108,7 +108,7 @@ def test_corrupt_latest_checkpoint_falls_back_and_says_so(tiny_root, reference, 
   else:
     os.remove(victim)
   capfd.readouterr()
-  train.train_and_evaluate(make_config(tiny_root), workdir)  # the same command: resumes from step 6
+  trainer.train_and_evaluate(make_config(tiny_root), workdir)  # the same command: resumes from step 6
   err = capfd.readouterr().err
   rel = os.path.relpath(victim, step_dir)
   want = "does not match its sha256" if damage == "flipped bytes" else "missing file"
@@ -125,7 +125,7 @@ def test_every_checkpoint_corrupt_is_one_clear_error(tiny_root, reference, copy_
   for step in (6, 8):
     _flip(_largest_file(os.path.join(workdir, "checkpoints", str(step)), "model"))
   with pytest.raises(checkpointing.CheckpointError, match="no intact checkpoint") as e:
-    train.train_and_evaluate(make_config(tiny_root), workdir)
+    trainer.train_and_evaluate(make_config(tiny_root), workdir)
   assert "\n" not in str(e.value) and "step 8" in str(e.value) and "step 6" in str(e.value)
   assert checkpointing.intact_steps(os.path.join(workdir, "checkpoints")) == []  # both quarantined, kept
   assert len(os.listdir(os.path.join(workdir, checkpointing.QUARANTINE))) == 2
@@ -191,6 +191,6 @@ def test_killed_between_latest_and_best_write_rewrites_best(tiny_root, reference
   cfg = make_config(tiny_root)
   cfg.train.num_steps = best_step  # nothing to train: only the resume and the test stage
   capfd.readouterr()
-  results = train.train_and_evaluate(cfg, workdir)
+  results = trainer.train_and_evaluate(cfg, workdir)
   assert "its best/ copy was not written" in capfd.readouterr().err
   assert checkpointing.intact_steps(best) == [best_step] and results["best_step"] == best_step
