@@ -141,7 +141,9 @@ class ModelSpec:
            f"'none' for model.name {m.name!r} (pose conditioning is an option of the flexloc model)",
            m.conditioning)
     unknown = set(d.modalities) - set(MODALITIES)
-    _check(not unknown, "data.modalities", f"names from {MODALITIES}", tuple(d.modalities))
+    if unknown:
+      raise ValueError(f"config.data.modalities: unknown {sorted(unknown)} in {tuple(d.modalities)}; expected "
+                       f"names from {MODALITIES}")
     _check(m.image_backbone in IMAGE_BACKBONES, "model.image_backbone", f"one of {IMAGE_BACKBONES}",
            m.image_backbone)
     _check(m.cnn_norm in CNN_NORMS, "model.cnn_norm", f"one of {CNN_NORMS}", m.cnn_norm)

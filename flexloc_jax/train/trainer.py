@@ -230,15 +230,18 @@ class _Loop:
     raise self.stop.interrupted(f"checkpoint saved at step {step} in {self.workdir}; rerun the same command to resume")
 
   def _check(self, step: int, m: dict) -> None:
+    latest = self.ckpts.latest_step()
+    kept = ("no checkpoint was written yet" if latest is None else
+            f"the last good checkpoint (step {latest}) is kept")
     if not m["finite"]:
       raise FloatingPointError(
           f"step {step}: non-finite loss ({m['loss']}) or gradient norm ({m['grad_norm']}); "
-          f"stopped, the last good checkpoint (step {self.ckpts.latest_step()}) is kept")
+          f"stopped, {kept}")
     if m["exploded"]:
       raise FloatingPointError(
           f"step {step}: exploding gradients (global norm {m['grad_norm']:.3g} > config.train."
-          f"max_grad_norm {self.config.train.max_grad_norm:g}); stopped, the last good checkpoint (step "
-          f"{self.ckpts.latest_step()}) is kept (lower train.learning_rate or set train.grad_clip_norm)")
+          f"max_grad_norm {self.config.train.max_grad_norm:g}); stopped, {kept} (lower train.learning_rate or "
+          f"set train.grad_clip_norm)")
 
   def train(self) -> float:
     """4. Steps `start`..`num_steps`; returns the training time. A first SIGTERM/SIGINT only sets

@@ -99,8 +99,8 @@ def test_gradient_clipping_in_config_clips_the_global_norm():
     ("train.keep_checkpoints", 0, "config.train.keep_checkpoints: expected >= 1"),
     ("train.learning_rate", float("nan"), "config.train.learning_rate: expected a finite value > 0"),
     ("pretrain.modalities", ("lidar",), "config.pretrain.modalities: expected modalities among config.data.modalities"),
-    ("data.modalities", ("camera", "sonar"), "config.data.modalities: expected names from ('camera', 'depth', "
-     "'audio', 'radar'), got ('camera', 'sonar')"),
+    ("data.modalities", ("camera", "sonar"), "config.data.modalities: unknown ['sonar'] in ('camera', 'sonar'); "
+     "expected names from ('camera', 'depth', 'audio', 'radar')"),
     ("data.root", "/nonexistent/flexloc-data", "config.data.root: /nonexistent/flexloc-data does not exist"),
 ])
 def test_config_fault_is_one_line_before_any_compute(tiny_root, tmp_path, key, value, needle):
