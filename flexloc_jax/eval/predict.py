@@ -76,11 +76,12 @@ def roll_poses(batch: dict) -> dict:
 
 
 def _batches(split, batch_size: int, mesh):
-  """(device batch, host batch of FRAME_KEYS) pairs over `split` in frame order. With a mesh each process
-  reads only its rows of each batch for the model, plus the few frame columns of the whole batch."""
+  """(batch sharding or None, this process's host batch, the whole batch's FRAME_KEYS columns) over `split` in
+  frame order. With a mesh each process reads only its rows of each batch for the model, plus the few frame
+  columns of the whole batch."""
   if mesh is None:
     for b in pipeline.BatchIterator(split, batch_size, shuffle=False, drop_remainder=False):
-      yield {k: jnp.asarray(v) for k, v in host_inputs(b).items()}, b, b
+      yield None, b, b
     return
   batch_sh = sharding.batch_sharding(mesh)
   index, count = sharding.process_shard(batch_sh, batch_size)
@@ -105,13 +106,13 @@ def predict(eval_step, variables, split, batch_size: int, *, subsets: Optional[S
   keeps = [(name, jnp.asarray(keep)) for name, keep in subsets]
   frames = {k: [] for k in FRAME_KEYS}
   outs = {name: {} for name, _ in subsets}
-  for device, local, batch in _batches(split, batch_size, mesh):
+  for batch_sh, local, batch in _batches(split, batch_size, mesh):
     if pose == "rolled":
       local = roll_poses(local)
-    if mesh is None:
+    if batch_sh is None:
       device_batch = {k: jnp.asarray(v) for k, v in host_inputs(local).items()}
     else:
-      device_batch = sharding.shard_batch(host_inputs(local), device, batch_size)
+      device_batch = sharding.shard_batch(host_inputs(local), batch_sh, batch_size)
     valid = batch["valid"]
     for name, keep in keeps:
       for k, v in sharding.to_host(eval_step(variables, device_batch, keep)).items():
