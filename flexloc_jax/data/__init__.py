@@ -17,4 +17,5 @@ The batch contract between the pipeline and the model (host numpy; B batch, N no
 """
 
 MODALITIES = ("camera", "depth", "audio", "radar")
+SPLITS = ("train", "val", "test")  # the split directories of a dataset root
 MODALITY_LABELS = {"camera": "camera", "depth": "depth", "audio": "audio", "radar": "mmWave"}  # the paper's names

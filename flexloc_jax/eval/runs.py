@@ -14,12 +14,11 @@ import orbax.checkpoint as ocp
 
 from flexloc_jax import config as config_lib
 from flexloc_jax import models
-from flexloc_jax.data import pipeline
+from flexloc_jax.data import SPLITS, pipeline
 from flexloc_jax.data.subsets import SubsetSplit, train_view_frames
 from flexloc_jax.runtime import checkpointing
 from flexloc_jax.validation import validate_config
 
-SPLITS = ("train", "val", "test")
 # Also evaluable: "heldout", the train-split frames a run held out (config.data.train_views / train_fraction).
 EVAL_SPLITS = SPLITS + ("heldout",)
 

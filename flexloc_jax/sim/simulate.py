@@ -61,11 +61,11 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
+from flexloc_jax.data import SPLITS
 from flexloc_jax.sim import motion as sim_motion
 from flexloc_jax.sim import scene as sim_scene
 from flexloc_jax.sim import sensors as sim_sensors
 
-SPLITS = ("train", "val", "test")
 NODE_IDS = (1, 2, 3)
 FRAME_MS = 66                       # GDTM's aligned frame grid.
 AUDIO_CHUNK = 1056                  # 66 ms at 16 kHz.

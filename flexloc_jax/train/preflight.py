@@ -8,8 +8,7 @@ import jax
 import numpy as np
 
 from flexloc_jax import models
-
-SPLITS = ("train", "val", "test")
+from flexloc_jax.data import SPLITS
 
 
 def check_workdir(workdir: str) -> None:

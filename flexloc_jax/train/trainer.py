@@ -31,7 +31,7 @@ import ml_collections
 
 from flexloc_jax import config as config_lib
 from flexloc_jax import models
-from flexloc_jax.data import pipeline
+from flexloc_jax.data import SPLITS, pipeline
 from flexloc_jax.data.batch import host_inputs
 from flexloc_jax.data.subsets import restrict_train_split
 from flexloc_jax.eval import evaluate, metrics
@@ -44,7 +44,6 @@ from flexloc_jax.train import preflight, setup
 from flexloc_jax.train.pretrain import merge_pretrained, pretrain_backbones
 from flexloc_jax.validation import validate_config
 
-SPLITS = preflight.SPLITS
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
