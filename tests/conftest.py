@@ -7,14 +7,31 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 
-# A persistent XLA compilation cache for the whole test session (and the bin/* subprocesses the tests
-# start, which inherit the environment): the same tiny model is compiled by many tests, and a cache hit
-# turns a ~15 s CPU compile into ~1 s. Set before jax is imported anywhere.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "flexloc-jax-test-xla-cache"))
+# A persistent XLA compilation cache for the test session (and the bin/* subprocesses the tests start, which
+# inherit the environment): the same tiny programs are compiled by many tests, and a cache hit skips XLA's
+# compile. A fresh temp dir per session, removed at its end, so every run of the suite is a cold run (what
+# CI sees); set JAX_COMPILATION_CACHE_DIR to keep one across runs. Set before jax is imported anywhere.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+  _SESSION_CACHE = tempfile.mkdtemp(prefix="flexloc-jax-test-xla-cache-")
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = _SESSION_CACHE
+else:
+  _SESSION_CACHE = None
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+# The suite's programs run a few steps at tiny shapes, so XLA's CPU compile is most of their cost and code
+# quality buys nothing: compile without LLVM's optimisation and with XLA's classic loop emitters instead of
+# its fusion emitters (together about a fifth of the compile time of the tiny train step; each step then runs
+# in tens of milliseconds instead of a few more; docs/PERFORMANCE.md), and run each program on one thread (the
+# suite runs in two worker processes, pyproject.toml). None of this changes the semantics of a program, and
+# the numerical tests compare against independent references with float tolerances.
+# Set an optimisation level in XLA_FLAGS yourself to test the optimised build.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = " ".join(filter(None, [
+      os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
+      "--xla_cpu_use_fusion_emitters=false", "--xla_cpu_multi_thread_eigen=false"]))
 
 # As bin/* do: keep XLA's per-step scratch memory mapped (before jax starts its threads; flexloc_jax/malloc.py).
 from flexloc_jax.runtime import malloc  # noqa: E402
@@ -26,6 +43,12 @@ import h5py
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+
+
+def pytest_sessionfinish(session, exitstatus):
+  if _SESSION_CACHE is not None and not hasattr(session.config, "workerinput"):
+    shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+
 
 T0_MS = 1_700_000_000_000  # 13 digits.
 STEP_MS = 66
@@ -156,6 +179,30 @@ def write_raw_split(split_dir, *, num_frames=12, seed=0, view_frames=None, img_h
   for f in files.values():
     f.close()
   return {"frames": frames, "poses": poses_of, "segments": segments}
+
+
+@pytest.fixture(scope="session")
+def tiny_root(tmp_path_factory):
+  """One simulated tiny dataset with its preprocessing caches built, for the whole session; tests only read it."""
+  from flexloc_jax.sim import simulate
+  from flexloc_jax.train import trainer
+  import tiny
+  root = str(tmp_path_factory.mktemp("sim") / "tiny")
+  simulate.simulate_dataset(root, preset="tiny", seed=tiny.SIM_SEED, progress=False)
+  trainer.open_splits(tiny.make_config(root), root)
+  return root
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_root, tmp_path_factory):
+  """The workdir of one uninterrupted in-process run of the suite config (tests/tiny.py) on `tiny_root`: the
+  reference of the resume, interruption and storage tests, and a trained model for the evaluation tests.
+  Read-only: a test that changes it works on a copy."""
+  from flexloc_jax.train import trainer
+  import tiny
+  workdir = str(tmp_path_factory.mktemp("tiny-run") / "run")
+  trainer.train_and_evaluate(tiny.make_config(tiny_root), workdir)
+  return workdir
 
 
 @pytest.fixture

@@ -138,7 +138,7 @@ compiled = jax.jit(lambda a, b: a @ b).lower(a, b).compile()
 print(bench._flops(compiled), bench._flops(compiled, mesh.size))
 """
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "PYTHONPATH": root}
+  env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2", "PYTHONPATH": root}
   res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
   assert res.returncode == 0, res.stderr[-2000:]
   one_device, total = (float(x) for x in res.stdout.split())

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+import tiny
+
 from flexloc_jax import config as config_lib
 from flexloc_jax.data.batch import POSE_KEYS, host_inputs
 from flexloc_jax.eval import evaluate, metrics, runs
@@ -106,34 +108,31 @@ def _bin(name, *args, timeout=300):
 
 
 @pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-  """(base dir, a tiny simulated dataset under it)."""
-  from flexloc_jax.sim import simulate
+def trained(tiny_root, tiny_run, tmp_path_factory):
+  """(base dir, data root, two workdirs of the suite config): the session's trained run (seed 0), and seed 1's
+  init variables saved as its best checkpoint (no training: the evaluation is under test)."""
   base = tmp_path_factory.mktemp("evaluate")
-  data = str(base / "data")
-  simulate.simulate_dataset(data, preset="tiny", seed=0, progress=False)
-  return base, data
+  cfg = tiny.make_config(tiny_root)
+  cfg.seed = 1
+  workdir = str(base / "condconv-s1")
+  _init_workdir(workdir, cfg)
+  return base, tiny_root, [tiny_run, workdir]
 
 
-@pytest.fixture(scope="module")
-def trained(tiny_data):
-  """Two trained workdirs (condconv, 2 seeds: 3 steps each, no pretraining) on the tiny dataset."""
-  from flexloc_jax.train import trainer
-  base, data = tiny_data
-  workdirs = []
-  for seed in (0, 1):
-    cfg = config_lib.get_config("condconv", "tiny")
-    cfg.data.root = data
-    cfg.seed = seed
-    cfg.train.num_steps = 3
-    cfg.train.eval_every = 3
-    cfg.pretrain.enabled = False
-    cfg.model.image_backbone = "cnn"  # evaluation is what is tested: the SmallCNN compiles fast
-    workdir = str(base / f"condconv-s{seed}")
-    results = trainer.train_and_evaluate(cfg, workdir)
-    assert np.isfinite(results["test"]["mean_dist_cm"]) and set(results["test_per_view"]) == {"test00", "test01"}
-    workdirs.append(workdir)
-  return base, data, workdirs
+def _init_workdir(workdir, cfg):
+  """A workdir holding `cfg`'s init variables (seed cfg.seed) as its best checkpoint: (model, variables)."""
+  import jax
+  from flexloc_jax import models
+  from flexloc_jax.runtime import checkpointing
+  model = models.build_model(cfg)
+  variables = models.init_variables(model, jax.random.key(cfg.seed), cfg)
+  os.makedirs(workdir)
+  with open(os.path.join(workdir, "config.json"), "w") as fh:
+    fh.write(cfg.to_json())
+  ckpts = checkpointing.Checkpoints(workdir)
+  ckpts.save(1, variables, {"step": np.int32(1)}, {}, {"step": 1}, best=True)
+  ckpts.close()
+  return model, variables
 
 
 def test_bin_evaluate_end_to_end(trained):
@@ -226,19 +225,10 @@ def test_bin_evaluate_errors(trained, tmp_path):
 
 def _untrained_late_workdir(workdir, data):
   """A late-fusion workdir holding its init variables as the best checkpoint (no training: fast)."""
-  import jax
-  from flexloc_jax import models
-  from flexloc_jax.runtime import checkpointing
   cfg = config_lib.get_config("late", "tiny")
   cfg.data.root = data
-  model = models.build_model(cfg)
-  variables = models.init_variables(model, jax.random.key(0), cfg)
-  os.makedirs(workdir)
-  with open(os.path.join(workdir, "config.json"), "w") as fh:
-    fh.write(cfg.to_json())
-  ckpts = checkpointing.Checkpoints(workdir)
-  ckpts.save(1, variables, {"step": np.int32(1)}, {}, {"step": 1}, best=True)
-  ckpts.close()
+  cfg.model.image_backbone = "cnn"  # the evaluation is under test: the SmallCNN compiles fast
+  model, variables = _init_workdir(workdir, cfg)
   return cfg, model, variables
 
 
@@ -293,10 +283,10 @@ def test_late_fusion_evaluates_with_its_kalman_filter(trained):
 
 
 @pytest.mark.slow
-def test_late_fusion_trains_and_evaluates(tiny_data):
+def test_late_fusion_trains_and_evaluates(tiny_root, tmp_path):
   """configs/late.py through bin/train's function (with pretraining) and the same evaluation."""
   from flexloc_jax.train import trainer
-  base, data = tiny_data
+  base, data = tmp_path, tiny_root
   cfg = config_lib.get_config("late", "tiny")
   cfg.data.root = data
   cfg.train.num_steps = 2
@@ -322,14 +312,13 @@ def _to_device(batch):
   return {k: jnp.asarray(v) for k, v in host_inputs(batch).items()}
 
 
-def test_rolled_poses_change_only_what_the_pose_conditions(tiny_data):
+def test_rolled_poses_change_only_what_the_pose_conditions(tiny_root):
   """--pose=rolled gives node i the pose of node i+1 (numpy roll over the node axis) and nothing else; the
   unconditioned model's outputs are bit-identical under it, a pose-conditioned model's are not."""
   import jax
   from flexloc_jax import models
-  _, data = tiny_data
-  cfg = config_lib.get_config("condconv", "tiny")
-  cfg.data.root = data
+  data = tiny_root
+  cfg = tiny.make_config(data)  # the suite config: its eval program is the session's
   split = runs.open_eval_split(cfg, "test")
   batch = split.get(np.arange(8))
   rolled = roll_poses(batch)

@@ -89,7 +89,10 @@ def test_local_gaussian_head_and_nll():
 
 @pytest.fixture(scope="module")
 def tiny_late():
+  """The late-fusion model with the SmallCNN camera/depth backbone (these tests are about the fusion, the
+  local heads and the loss; the SmallCNN compiles in a fraction of the tiny ResNet-18's time)."""
   cfg = config_lib.get_config("late", "tiny")
+  cfg.model.image_backbone = "cnn"
   model = models.build_model(cfg)
   return cfg, model, models.init_variables(model, jax.random.key(0), cfg)
 
@@ -109,6 +112,7 @@ def test_late_model_shares_backbone_layout_and_ignores_pose(tiny_late):
   spec = models.ModelSpec.from_config(cfg)
   assert isinstance(model, late.LateFusion) and spec.name == "late" and spec.conditioning == "none"
   early_cfg = config_lib.get_config("none", "tiny")
+  early_cfg.model.image_backbone = cfg.model.image_backbone
   early_model = models.build_model(early_cfg)
   early = jax.eval_shape(lambda: models.init_variables(early_model, jax.random.key(0), early_cfg))
   for m in cfg.data.modalities:  # Same backbone + adapter trees: pretrained / ImageNet weights load as is.

@@ -50,13 +50,17 @@ def _random_batch(cfg, b=B, seed=0):
 
 
 class _Lazy(dict):
-  """Builds each tiny variant (config, model, variables) on first use, once per module."""
+  """Builds each tiny variant (config, model, variables) on first use, once per module: `tiny[cond]` with the
+  SmallCNN camera/depth backbone (these tests are about the conditioning, the masks and the head, and the
+  SmallCNN compiles in a fraction of the tiny ResNet-18's time), `tiny[cond, "resnet18"]` with the paper's."""
 
-  def __missing__(self, cond):
+  def __missing__(self, key):
+    cond, backbone = (key, "cnn") if isinstance(key, str) else key
     cfg = config_lib.get_config(cond, "tiny")
+    cfg.model.image_backbone = backbone
     model = models.build_model(cfg)
-    self[cond] = (cfg, model, models.init_variables(model, jax.random.key(0), cfg))
-    return self[cond]
+    self[key] = (cfg, model, models.init_variables(model, jax.random.key(0), cfg))
+    return self[key]
 
 
 _FORWARDS = {}
@@ -79,7 +83,7 @@ def tiny():
   return _Lazy()
 
 
-@pytest.mark.parametrize("cond", VARIANTS)
+@pytest.mark.parametrize("cond", VARIANTS + (("condconv", "resnet18"),))
 def test_outputs_are_valid_gaussians(tiny, cond):
   cfg, model, variables = tiny[cond]
   inputs, pose, mask = _random_batch(cfg)
@@ -200,9 +204,10 @@ def test_macs_match_hand_count_on_small_conv_dense_model():
 
 def test_summary_binary_prints_json():
   env = dict(os.environ, PYTHONPATH=ROOT)
+  # The suite's SmallCNN model (tests/tiny.py; bin/evaluate's test runs the same summary: one compile).
   out = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "summary"),
-                        f"--config={os.path.join(ROOT, 'configs', 'condconv.py')}:tiny"],
-                       capture_output=True, text=True, env=env, check=True)
+                        f"--config={os.path.join(ROOT, 'configs', 'condconv.py')}:tiny",
+                        "--config.model.image_backbone=cnn"], capture_output=True, text=True, env=env, check=True)
   s = json.loads(out.stdout.strip().splitlines()[-1])
   assert s["conditioning_params"] == 53_904
   assert s["params"] > s["conditioning_params"] > 0 and s["macs_per_sample"] > 0
@@ -243,8 +248,10 @@ def test_skipping_dropped_modalities_changes_nothing(cond, image_backbone):
       return value, (model.global_gaussian(out, batch, mask), upd)
 
     results.append(jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"]))
+  # Two programs that sum in different orders: equal to float32 rounding of each leaf's largest value.
   for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1])):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    b = np.asarray(b)
+    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5 * max(1.0, float(np.abs(b).max())))
 
 
 def test_image_vit_backbone_rejects_indivisible_patch():
@@ -336,9 +343,10 @@ def test_conv_patch_grad_matches_numpy(shape, kernel, stride):
   pad = (kernel - 1) // 2
   ref = lambda x, w: _lax_conv(x, w, stride, pad)
   y = ref(x, w)
-  np.testing.assert_allclose(conv_patch_grad(x, w, stride, pad), y, rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(jax.jit(conv_patch_grad, static_argnums=(2, 3))(x, w, stride, pad), y, rtol=1e-4,
+                             atol=1e-4)
   g = rng.normal(size=y.shape)
-  dx, dk = jax.grad(lambda x, w: jnp.sum(conv_patch_grad(x, w, stride, pad) * g), (0, 1))(x, w)
+  dx, dk = jax.jit(jax.grad(lambda x, w: jnp.sum(conv_patch_grad(x, w, stride, pad) * g), (0, 1)))(x, w)
   np.testing.assert_allclose(dx, jax.grad(lambda x: jnp.sum(ref(x, w) * g))(x), rtol=1e-4, atol=1e-3)
   xp = np.pad(np.asarray(x, np.float64), ((0, 0), (pad, pad), (pad, pad), (0, 0)))
   ho, wo = y.shape[1:3]
@@ -370,13 +378,13 @@ def test_winograd_conv_matches_numpy_and_xla(tile, shape):
   rng = np.random.default_rng(tile)
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   w = jnp.asarray(rng.normal(size=(3, 3, shape[-1], 5)), jnp.float32)
-  y = winograd_conv(x, w, tile)
+  y = jax.jit(winograd_conv, static_argnums=2)(x, w, tile)  # jitted: one compile, not one per eager op
   want = _numpy_conv3x3(x, w)
   assert y.shape == want.shape and y.dtype == jnp.float32
   np.testing.assert_allclose(y, want, rtol=0, atol=2e-5 * np.abs(want).max())
   g = rng.normal(size=want.shape).astype(np.float32)
-  ours = jax.grad(lambda x, w: jnp.sum(winograd_conv(x, w, tile) * g), (0, 1))(x, w)
-  ref = jax.grad(lambda x, w: jnp.sum(_lax_conv(x, w, 1, 1) * g), (0, 1))(x, w)
+  ours = jax.jit(jax.grad(lambda x, w: jnp.sum(winograd_conv(x, w, tile) * g), (0, 1)))(x, w)
+  ref = jax.jit(jax.grad(lambda x, w: jnp.sum(_lax_conv(x, w, 1, 1) * g), (0, 1)))(x, w)
   for a, b in zip(ours, ref):
     np.testing.assert_allclose(a, b, rtol=0, atol=2e-5 * np.abs(np.asarray(b)).max())
 
@@ -439,11 +447,11 @@ def test_max_pool_matches_flax_and_numpy_gradient(shape):
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   for window, stride, pad in [(3, 2, 1), (2, 2, 0), (3, 1, 1)]:
-    y = max_pool(x, window, stride, pad)
+    y = jax.jit(max_pool, static_argnums=(1, 2, 3))(x, window, stride, pad)
     np.testing.assert_array_equal(y, nn.max_pool(x, (window, window), (stride, stride),
                                                  padding=((pad, pad), (pad, pad))))
     g = rng.normal(size=y.shape)
-    dx = jax.grad(lambda x: jnp.sum(max_pool(x, window, stride, pad) * g))(x)
+    dx = jax.jit(jax.grad(lambda x: jnp.sum(max_pool(x, window, stride, pad) * g)))(x)
     want = np.zeros(shape)
     xp = np.pad(np.asarray(x, np.float64), ((0, 0), (pad, pad), (pad, pad), (0, 0)), constant_values=-np.inf)
     for bi in range(shape[0]):
@@ -480,7 +488,7 @@ for conv in (lambda x, w: conv_patch_grad(x, w, 2, 1), lambda x, w: winograd_con
       np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-5 * np.abs(np.asarray(b)).max())
 print('ok')
 """
-  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "PYTHONPATH": ROOT}
+  env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2", "PYTHONPATH": ROOT}
   res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
   assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr[-2000:]
 
@@ -498,10 +506,10 @@ def test_patch_conv_matches_lax_conv(shape, kernel, stride):
   ref = lambda x, w: _lax_conv(x, w, stride, pad)
 
   ours = lambda x, w: patch_conv(x, w, stride, pad)
-  np.testing.assert_allclose(ours(x, w), ref(x, w), rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(jax.jit(ours)(x, w), ref(x, w), rtol=1e-4, atol=1e-4)
   g = rng.normal(size=ref(x, w).shape).astype(np.float32)
   loss = lambda f: lambda x, w: jnp.sum(f(x, w) * g)
-  for a, b in zip(jax.grad(loss(ours), (0, 1))(x, w), jax.grad(loss(ref), (0, 1))(x, w)):
+  for a, b in zip(jax.jit(jax.grad(loss(ours), (0, 1)))(x, w), jax.jit(jax.grad(loss(ref), (0, 1)))(x, w)):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3)
   with pytest.raises(ValueError, match="patch_conv"):
     patch_conv(x[..., :1], w, stride, pad) if shape[-1] > 1 else patch_conv(x[0], w, stride, pad)

@@ -38,16 +38,6 @@ TESTS = os.path.dirname(os.path.abspath(__file__))
 CHILD_TIMEOUT_S = 900  # Per child (or pair); the tiny model compiles in ~15 s, far longer on a loaded machine.
 
 
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-  """A simulated tiny dataset with its caches built (children only read them)."""
-  from flexloc_jax.sim import simulate
-  root = str(tmp_path_factory.mktemp("sim") / "tiny")
-  simulate.simulate_dataset(root, preset="tiny", seed=3, progress=False)
-  trainer.open_splits(_config(root), root)
-  return root
-
-
 def _config(root, rules="replicated", batch_size=4, **train_overrides):
   cfg = config_lib.get_config("condconv", "tiny")
   cfg.data.root = root
@@ -171,25 +161,44 @@ def _flat(tree) -> dict:
           for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
-def compare_training(a: dict, b: dict) -> dict:
-  """Largest differences between two run_steps results, params split by whether their gradient is real.
+def compare_training(a: dict, b: dict, steps: int, lr: float = 5e-4) -> dict:
+  """Largest differences between two training results (params and Adam first moments, flat), element by element.
 
-  A parameter whose gradient is zero up to float roundoff (here the CondConv per-kernel token biases, which
-  a LayerNorm cancels) is moved by Adam by about +-lr per step in the direction of that roundoff, so two
-  correct programs that sum in different orders disagree on it by up to 2 lr per step. Those are recognised
-  by their Adam first moment (< 1e-6 of the largest) and compared through it; all others by value.
+  Adam moves a parameter by about lr * m / sqrt(v) per step however small its gradient is. An element whose
+  gradient is zero up to float roundoff (a CondConv token bias that a LayerNorm cancels, a weight of a unit that
+  no sample of the batch activates) therefore moves by up to +-lr per step in the direction of that roundoff,
+  and two correct programs that sum in different orders disagree on it by up to 2 lr per step. Such elements
+  are recognised by their first moments: below 1e-6 of the largest, or disagreeing between the two runs by more
+  than 1e-3 of their own size. They are bounded by Adam's step (`undetermined_over_lr_steps` <= 2) and counted;
+  every other element is compared by value (`param_abs`).
   """
   pa, pb, ma, mb = _flat(a["params"]), _flat(b["params"]), _flat(a["mu"]), _flat(b["mu"])
   top = max(float(np.abs(v).max()) for v in mb.values())
-  real = {k for k in pb if np.abs(mb[k]).max() >= 1e-6 * top}
+  param_abs, undetermined_abs, undetermined, total = 0.0, 0.0, 0, 0
+  for k in pb:
+    diff = np.abs(pa[k] - pb[k])
+    det = (np.abs(mb[k]) >= 1e-6 * top) & (np.abs(ma[k] - mb[k]) <= 1e-3 * np.abs(mb[k]))
+    param_abs = max(param_abs, float(diff[det].max(initial=0.0)))
+    undetermined_abs = max(undetermined_abs, float(diff[~det].max(initial=0.0)))
+    undetermined += int((~det).sum())
+    total += diff.size
   return {
       "loss_rel": max(abs(x - y) / abs(y) for x, y in zip(a["loss"], b["loss"])),
-      "param_abs": max(float(np.abs(pa[k] - pb[k]).max()) for k in real),
-      "param_scale": max(float(np.abs(pb[k]).max()) for k in real),
+      "param_abs": param_abs,
+      "param_scale": max(float(np.abs(v).max()) for v in pb.values()),
       "mu_abs_over_top": max(float(np.abs(ma[k] - mb[k]).max()) for k in pb) / top,
-      "roundoff_gradient_params": sorted(set(pb) - real),
+      "undetermined_over_lr_steps": undetermined_abs / (lr * steps),
+      "undetermined_fraction": undetermined / total,
       "leaves": len(pb),
   }
+
+
+def assert_same_training(r: dict, loss_rel: float = 1e-5) -> None:
+  """compare_training's bounds for two correct programs on the same batches."""
+  assert r["loss_rel"] < loss_rel, r
+  assert r["param_abs"] < 1e-5, r  # params of size up to r["param_scale"] (~1)
+  assert r["mu_abs_over_top"] < 1e-6, r
+  assert r["undetermined_over_lr_steps"] <= 2.0 + 1e-3 and r["undetermined_fraction"] < 1e-2, r
 
 
 def worker_four_devices(root, out_path):
@@ -199,7 +208,7 @@ def worker_four_devices(root, out_path):
   report = {}
   for rules in ("replicated", "fsdp"):
     got = run_steps(root, 4, rules=rules, batch_size=8)
-    report[rules] = compare_training(got, plain) | {"specs": got["specs"], "loss": got["loss"]}
+    report[rules] = compare_training(got, plain, 4) | {"specs": got["specs"], "loss": got["loss"]}
   report["plain_loss"] = plain["loss"]
   with open(out_path, "w") as fh:
     json.dump(report, fh)
@@ -361,11 +370,7 @@ def test_sharded_step_on_4_devices_matches_single_device(tiny_root, tmp_path):
   _run([(_python(f"t.worker_four_devices({tiny_root!r}, {str(out)!r})"), _env(4))])
   report = json.loads(out.read_text())
   for rules in ("replicated", "fsdp"):
-    r = report[rules]
-    assert r["loss_rel"] < 1e-5, (rules, r["loss"], report["plain_loss"])
-    assert r["param_abs"] < 1e-5, (rules, r)  # params of size up to r["param_scale"] (~1)
-    assert r["mu_abs_over_top"] < 1e-6, (rules, r)
-    assert all("bias_head" in k for k in r["roundoff_gradient_params"]) and len(r["roundoff_gradient_params"]) <= 8
+    assert_same_training(report[rules] | {"rules": rules, "plain_loss": report["plain_loss"]})
   specs, P = report["fsdp"]["specs"], jax.sharding.PartitionSpec
   assert specs["fusion/ff_0/fc1/kernel"] == str(P(None, "data"))   # (32, 96): axis 1
   assert specs["camera_adapter/fc1/kernel"] == str(P("data"))      # (64, 32): axis 0
@@ -395,8 +400,7 @@ def test_two_processes_with_gloo_match_one_process(tiny_root, tmp_path):
     np.testing.assert_array_equal(local[0][k], local[1][k], err_msg=k)  # the two processes' own copies agree
   got = {"loss": list(z[0]["loss"]), "params": _unflat_npz(z[0], "params"), "mu": _unflat_npz(z[0], "mu")}
   single = {"loss": single["loss"], "params": _flat(single["params"]), "mu": _flat(single["mu"])}
-  r = compare_training(got, single)
-  assert r["loss_rel"] < 1e-5 and r["param_abs"] < 1e-5 and r["mu_abs_over_top"] < 1e-6, r
+  assert_same_training(compare_training(got, single, 3))
 
 
 def test_bin_train_two_processes(tiny_root, tmp_path):
@@ -428,8 +432,7 @@ def test_bin_train_two_processes(tiny_root, tmp_path):
     res[name] = {"params": mv["params"], "mu": _adam_mu(opt["opt_state"]), "data": data,
                  "loss": [meta["val"]["mean_dist_cm"]], "step": int(opt["step"])}
   assert res["two"]["data"] == res["one"]["data"] and res["two"]["step"] == 4
-  r = compare_training(res["two"], res["one"])
-  assert r["loss_rel"] < 1e-4 and r["param_abs"] < 1e-5 and r["mu_abs_over_top"] < 1e-6, r
+  assert_same_training(compare_training(res["two"], res["one"], 4), loss_rel=1e-4)
   # Written by process 0 only (the other processes' copies would interleave into one corrupt file).
   with open(os.path.join(two, "results.json")) as fh:
     text = fh.read()
@@ -479,5 +482,4 @@ def test_checkpoint_train_on_4_evaluate_on_1_resume_on_2(tiny_root, tmp_path):
     res[name] = {"params": mv["params"], "mu": _adam_mu(opt["opt_state"]), "data": data,
                  "loss": [meta["val"]["mean_dist_cm"]]}
   assert res["resumed"]["data"] == res["straight"]["data"]
-  r = compare_training(res["resumed"], res["straight"])
-  assert r["loss_rel"] < 1e-4 and r["param_abs"] < 1e-5 and r["mu_abs_over_top"] < 1e-6, r
+  assert_same_training(compare_training(res["resumed"], res["straight"], 6), loss_rel=1e-4)

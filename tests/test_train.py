@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import tiny
 import train_faults
 from flexloc_jax import config as config_lib
 from flexloc_jax import models
@@ -19,14 +20,6 @@ from flexloc_jax.train.state import make_optimizer
 from flexloc_jax.train.steps import draw_modality_keep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-  from flexloc_jax.sim import simulate
-  root = str(tmp_path_factory.mktemp("sim") / "tiny")
-  simulate.simulate_dataset(root, preset="tiny", seed=3, progress=False)
-  return root
 
 
 def _config(root, cond="condconv", **train_overrides):
@@ -52,10 +45,15 @@ def _fixed_loss(cfg, variables, root):
   return float(jax.jit(loss)(variables, batch))
 
 
-def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
-  cfg = _config(tiny_root, num_steps=12, eval_every=6, log_every=3)
-  cfg.pretrain.steps = 2
+@pytest.mark.parametrize("image_backbone", ["cnn", pytest.param("resnet18", marks=pytest.mark.slow)])
+def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path, image_backbone):
+  """train_and_evaluate with pretraining: checkpoints, metrics, the shared pretraining cache, and a model that
+  learned. The SmallCNN run is the suite config's model (its train program is the session's); the ResNet-18
+  run (slow) adds the frozen stages."""
+  cfg = tiny.make_config(tiny_root, num_steps=12, eval_every=6, log_every=3)
+  cfg.pretrain.enabled, cfg.pretrain.steps = True, 2
   cfg.pretrain.cache_dir = str(tmp_path / "pretrain-cache")
+  cfg.model.image_backbone = image_backbone
   cfg.model.resnet_frozen_stages = 1
   workdir = str(tmp_path / "run")
   results = trainer.train_and_evaluate(cfg, workdir)
@@ -67,9 +65,8 @@ def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
   assert [n.split("-")[0] for n in cached] == ["audio", "radar"], cached
   # Another run sharing the cache (another workdir, another variant) loads the same backbones; another seed
   # pretrains its own.
-  other = _config(tiny_root, num_steps=12, eval_every=6, log_every=3)
-  other.pretrain.steps, other.pretrain.cache_dir, other.model.conditioning = 2, cfg.pretrain.cache_dir, "cln"
-  other.model.resnet_frozen_stages = 1  # the key covers the whole model config (conditioning aside)
+  other = config_lib.ml_collections.ConfigDict(cfg.to_dict())
+  other.model.conditioning = "cln"  # the key covers the whole model config (conditioning aside)
   split = trainer.open_splits(other, tiny_root, ("train",))["train"]
   again = pretrain.pretrain_backbones(other, str(tmp_path / "other"), split, sharding.make_mesh(other))
   assert sorted(os.listdir(cfg.pretrain.cache_dir)) == cached and not os.path.exists(tmp_path / "other")
@@ -87,13 +84,14 @@ def test_train_end_to_end_checkpoints_and_learns(tiny_root, tmp_path):
   assert step in (6, 12) and meta["config"]["model"]["conditioning"] == "condconv"
   latest, _, _ = checkpointing.restore_model(workdir, init, which="latest")
   assert _fixed_loss(cfg, latest, tiny_root) < _fixed_loss(cfg, init, tiny_root)
-  # Frozen stages (stem + layer1) never change; layer2 onwards trains. The audio backbone was replaced by
-  # its pretrained weights, so it differs from the init too.
-  for bb in ("camera_backbone", "depth_backbone"):
-    a, b = init["params"][bb], latest["params"][bb]
-    np.testing.assert_array_equal(a["conv1"]["kernel"], b["conv1"]["kernel"])
-    np.testing.assert_array_equal(a["layer1_1"]["conv2"]["kernel"], b["layer1_1"]["conv2"]["kernel"])
-    assert not np.array_equal(a["layer2_0"]["conv1"]["kernel"], b["layer2_0"]["conv1"]["kernel"])
+  if image_backbone == "resnet18":
+    # Frozen stages (stem + layer1) never change; layer2 onwards trains.
+    for bb in ("camera_backbone", "depth_backbone"):
+      a, b = init["params"][bb], latest["params"][bb]
+      np.testing.assert_array_equal(a["conv1"]["kernel"], b["conv1"]["kernel"])
+      np.testing.assert_array_equal(a["layer1_1"]["conv2"]["kernel"], b["layer1_1"]["conv2"]["kernel"])
+      assert not np.array_equal(a["layer2_0"]["conv1"]["kernel"], b["layer2_0"]["conv1"]["kernel"])
+  # The audio backbone was replaced by its pretrained weights, so it differs from the init too.
   pre = models.count_params(latest["params"]["audio_backbone"])
   assert pre > 0 and not np.array_equal(init["params"]["audio_backbone"]["enc"]["pos"],
                                         latest["params"]["audio_backbone"]["enc"]["pos"])
@@ -120,28 +118,23 @@ def test_small_cnn_pretraining_loads_whole_into_a_cln_model(tiny_root, tmp_path,
   np.testing.assert_array_equal(merged["conv1"]["kernel"], pre["none"]["conv1"]["kernel"])
 
 
-def test_resume_is_exact(tiny_root, tmp_path):
-  k = 3
-  straight = str(tmp_path / "straight")
+def test_resume_is_exact(tiny_root, tiny_run, tmp_path):
+  """A run stopped at step 4 and resumed by the same command with 8 steps ends in the state of the session's
+  uninterrupted 8-step run (tests/tiny.py)."""
   split_run = str(tmp_path / "split")
-  cfg2 = _config(tiny_root, num_steps=2 * k, eval_every=k, log_every=k)
-  cfg1 = _config(tiny_root, num_steps=k, eval_every=k, log_every=k)
-  for cfg in (cfg1, cfg2):  # resuming is what is tested: the SmallCNN compiles in a fraction of the ResNet's time
-    cfg.pretrain.enabled = False
-    cfg.model.image_backbone = "cnn"
-  trainer.train_and_evaluate(cfg2, straight)
-  trainer.train_and_evaluate(cfg1, split_run)       # stop after k steps
-  trainer.train_and_evaluate(cfg2, split_run)       # the same command with 2k steps resumes at k
-  model = models.build_model(cfg2)
-  init = models.init_variables(model, jax.random.key(0), cfg2)
-  tx = make_optimizer(cfg2, init["params"], model.spec)
+  trainer.train_and_evaluate(tiny.make_config(tiny_root, num_steps=tiny.STEPS // 2), split_run)  # stops at 4
+  trainer.train_and_evaluate(tiny.make_config(tiny_root), split_run)  # the full command resumes at 4
+  cfg = tiny.make_config(tiny_root)
+  model = models.build_model(cfg)
+  init = models.init_variables(model, jax.random.key(0), cfg)
+  tx = make_optimizer(cfg, init["params"], model.spec)
   abstract_opt = {"step": jnp.int32(0), "opt_state": tx.init(init["params"])}
-  a = checkpointing.Checkpoints(straight)
+  a = checkpointing.Checkpoints(tiny_run)
   b = checkpointing.Checkpoints(split_run)
   ma, oa, da, _ = a.restore(init, abstract_opt)
   mb, ob, db, _ = b.restore(init, abstract_opt)
   assert da == db                                   # the same data position (epoch, samples served)
-  assert int(oa["step"]) == int(ob["step"]) == 2 * k
+  assert int(oa["step"]) == int(ob["step"]) == tiny.STEPS
   for x, y in zip(jax.tree.leaves((ma, oa)), jax.tree.leaves((mb, ob))):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
   a.close()
@@ -150,9 +143,7 @@ def test_resume_is_exact(tiny_root, tmp_path):
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_root, tmp_path, monkeypatch):
   train_faults.poison_target(monkeypatch, 5, train_faults.nan)  # a NaN target at step 5: a NaN loss
-  cfg = _config(tiny_root, num_steps=8, eval_every=2, log_every=2)
-  cfg.pretrain.enabled = False
-  cfg.model.image_backbone = "cnn"  # the guard is what is tested, not the backbone
+  cfg = tiny.make_config(tiny_root, log_every=2)
   workdir = str(tmp_path / "nan")
   with pytest.raises(FloatingPointError, match=r"step 5: non-finite loss \(nan\)"):
     trainer.train_and_evaluate(cfg, workdir)
@@ -229,13 +220,14 @@ def test_cln_lr_scale_scales_only_the_pose_expand_updates():
   parameters (cond_expand_*) move s times as far as every other trainable parameter; frozen ones not at all."""
   cfg = config_lib.get_config("cln", "tiny")
   model = models.build_model(cfg)
-  params = models.init_variables(model, jax.random.key(0), cfg)["params"]
+  # Zero parameters of the model's shapes (Adam's first update does not depend on their values; no init compile).
+  params = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), models.abstract_variables(model, cfg)["params"])
   grads = jax.tree.map(lambda p: jnp.full_like(p, 0.5), params)
   steps = {}
   for scale in (1.0, 7.0):
     cfg.train.cln_lr_scale = scale
     tx = make_optimizer(cfg, params, model.spec)
-    steps[scale], _ = tx.update(grads, tx.init(params), params)
+    steps[scale], _ = jax.jit(tx.update)(grads, tx.init(params), params)
   expand = models.pose_expand_mask(params)
   assert any(jax.tree.leaves(expand)) and not all(jax.tree.leaves(expand))
   lr = cfg.train.learning_rate

@@ -6,7 +6,7 @@ pytest imports every conftest.py as the module `conftest`, so after this one is 
 import importlib.util as _util
 import os as _os
 
-from relhelp import copy_of, reference, tiny_root  # noqa: F401  (pytest fixtures)
+from relhelp import copy_of, reference  # noqa: F401  (pytest fixtures)
 
 _spec = _util.spec_from_file_location(
     "flexloc_tests_conftest", _os.path.join(_os.path.dirname(_os.path.dirname(_os.path.abspath(__file__))), "conftest.py"))

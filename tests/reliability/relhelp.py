@@ -1,4 +1,4 @@
-"""Helpers of the fault-injection suite: a simulated tiny dataset, an uninterrupted reference run, and
+"""Helpers of the fault-injection suite: the uninterrupted reference run (the session's `tiny_run`), and
 bin/train as a subprocess whose stderr lines are timestamped (to signal it at a given moment)."""
 from __future__ import annotations
 
@@ -19,41 +19,13 @@ import pytest
 
 from flexloc_jax import models
 from flexloc_jax.runtime import checkpointing
-from flexloc_jax import config as config_lib
-from flexloc_jax.train import trainer
 from flexloc_jax.train.state import make_optimizer
+from tiny import EVAL_EVERY, STEPS, make_config, overrides  # noqa: F401  (re-exported for the tests here)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # bin/train with a SIGKILL inside one checkpoint save (train_kill_in_save.py; the library has no such hook).
 KILL_IN_SAVE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train_kill_in_save.py")
 KILL_IN_SAVE_ENV = "FLEXLOC_TEST_KILL_IN_SAVE"
-STEPS, EVAL_EVERY = 8, 2
-
-
-@pytest.fixture(scope="session")
-def tiny_root(tmp_path_factory):
-  from flexloc_jax.sim import simulate
-  root = str(tmp_path_factory.mktemp("rel-sim") / "tiny")
-  simulate.simulate_dataset(root, preset="tiny", seed=3, progress=False)
-  return root
-
-
-def overrides(root: str, **train_overrides) -> dict:
-  """The config of every run here: tiny, no pretraining, STEPS steps, a checkpoint every EVAL_EVERY, and the
-  SmallCNN camera/depth backbone (these tests are about checkpoints, signals and faults, not the backbone; the
-  tiny ResNet-18 took most of each run's compile time)."""
-  o = {"data.root": root, "data.simulate_if_missing": False, "pretrain.enabled": False,
-       "model.image_backbone": "cnn", "train.num_steps": STEPS, "train.eval_every": EVAL_EVERY, "train.log_every": 1}
-  o.update({f"train.{k}": v for k, v in train_overrides.items()})
-  return o
-
-
-def make_config(root: str, **train_overrides):
-  cfg = config_lib.get_config("condconv", "tiny")
-  for key, value in overrides(root, **train_overrides).items():
-    section, name = key.split(".")
-    setattr(cfg[section], name, value)
-  return cfg
 
 
 def train_cmd(workdir: str, root: str, *, kill_in_save: Optional[str] = None, **train_overrides) -> list:
@@ -68,7 +40,9 @@ def env(kill_in_save: Optional[str] = None) -> dict:
   """The subprocesses' environment: one XLA host device, as in this (the reference's) process, so that
   bin/train and in-process runs execute the same program (bin/train would otherwise use one per core).
   `kill_in_save`: "STEP:PHASE" for train_kill_in_save.py."""
-  out = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+  flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+  out = dict(os.environ, PYTHONPATH=ROOT,
+             XLA_FLAGS=" ".join(flags + ["--xla_force_host_platform_device_count=1"]))
   out.pop(KILL_IN_SAVE_ENV, None)
   if kill_in_save:
     out[KILL_IN_SAVE_ENV] = kill_in_save
@@ -170,11 +144,9 @@ def assert_same_state(a_workdir: str, b_workdir: str, cfg) -> None:
 
 
 @pytest.fixture(scope="session")
-def reference(tiny_root, tmp_path_factory):
-  """An uninterrupted run of the suite's config (in-process); its workdir is read-only for the tests."""
-  workdir = str(tmp_path_factory.mktemp("rel-ref") / "run")
-  trainer.train_and_evaluate(make_config(tiny_root), workdir)
-  return workdir
+def reference(tiny_run):
+  """The session's uninterrupted run of the suite config (tests/conftest.py `tiny_run`); read-only here."""
+  return tiny_run
 
 
 @pytest.fixture

@@ -29,10 +29,11 @@ def _assert_nothing_partial_is_used(workdir):
       assert checkpointing.verify(os.path.join(workdir, kind, str(step))) is None, (kind, step)
 
 
+# slow: two bin/train runs each. By default tests/reliability/test_storage.py checks that partial and
+# manifest-less checkpoints are never used; the slow sweep also kills at random moments.
+@pytest.mark.slow
 @pytest.mark.parametrize("phase", ["write", "manifest"])
 def test_kill9_during_checkpoint_write_then_same_command_resumes(tiny_root, reference, tmp_path, phase):
-  if phase == "manifest" and not os.environ.get("FLEXLOC_RELIABILITY_FULL"):
-    pytest.skip("covered by the slow sweep (set FLEXLOC_RELIABILITY_FULL=1 to run here)")
   workdir = str(tmp_path / "run")
   kill = f"4:{phase}"  # SIGKILL inside step 4's save (train_kill_in_save.py), once per workdir
   first = run_train(workdir, tiny_root, kill_in_save=kill)
@@ -50,6 +51,9 @@ def test_kill9_during_checkpoint_write_then_same_command_resumes(tiny_root, refe
   assert_same_state(reference, workdir, make_config(tiny_root))
 
 
+# slow: a bin/train run and an in-process resume. By default the second-signal test checks that SIGTERM starts
+# the save and that nothing partial is left in use.
+@pytest.mark.slow
 def test_sigterm_saves_a_checkpoint_and_exits_zero(tiny_root, reference, tmp_path):
   workdir = str(tmp_path / "run")
   run = Train(train_cmd(workdir, tiny_root))

@@ -22,9 +22,11 @@ from flexloc_jax.train import trainer
 from flexloc_jax.train.state import make_optimizer
 
 
+# slow: two runs of a program of its own each. By default tests/test_train.py's NaN-loss test covers the stop
+# and the kept checkpoint.
+@pytest.mark.slow
 @pytest.mark.parametrize("poison, stop_step, needle", [
-    # slow: tests/test_train.py::test_nan_loss_stops_and_keeps_last_good_checkpoint covers a NaN loss by default.
-    pytest.param(train_faults.nan, 5, "step 5: non-finite loss (nan)", marks=pytest.mark.slow),
+    (train_faults.nan, 5, "step 5: non-finite loss (nan)"),
     # A target 1e3 times out of range: a huge but finite loss, and a gradient norm far above max_grad_norm.
     (train_faults.scaled(1e3), 3, "step 3: exploding gradients (global norm"),
 ], ids=["nan", "explode"])
@@ -71,13 +73,14 @@ def test_gradient_clipping_in_config_clips_the_global_norm():
   huge gradients Adam's first moment is 0.1 * the clipped gradient (norm 0.1 * clip), else 0.1 * the raw one."""
   cfg = make_config("unused")
   model = models.build_model(cfg)
-  params = models.init_variables(model, jax.random.key(0), cfg)["params"]
+  # Zero parameters of the model's shapes: the first moment does not depend on their values (no init compile).
+  params = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), models.abstract_variables(model, cfg)["params"])
   grads = jax.tree.map(lambda p: jnp.full_like(p, 1e3), params)
   norms = {}
   for clip in (0.0, 2.0):
     cfg.train.grad_clip_norm = clip
     tx = make_optimizer(cfg, params, model.spec)
-    _, state = tx.update(grads, tx.init(params), params)
+    _, state = jax.jit(tx.update)(grads, tx.init(params), params)
     adam = [s for s in jax.tree.leaves(state, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
             if isinstance(s, optax.ScaleByAdamState)]
     norms[clip] = float(optax.global_norm([s.mu for s in adam]))
@@ -127,7 +130,7 @@ def test_bin_train_config_faults_one_line(tiny_root, tmp_path):
   lines = unknown.stderr.strip().splitlines()
   assert unknown.returncode == 2 and len(lines) == 1, lines
   assert lines[0].startswith("error: unknown config key") and "lerning_rate" in lines[0]
-  four = dict(env(), XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  four = dict(env(), XLA_FLAGS=env()["XLA_FLAGS"].replace("device_count=1", "device_count=4"), JAX_PLATFORMS="cpu")
   indivisible = subprocess.run(train_cmd(workdir, tiny_root, batch_size=6), capture_output=True, text=True, env=four,
                                timeout=120)
   lines = indivisible.stderr.strip().splitlines()

@@ -97,8 +97,10 @@ def _flip(path: str, count: int = 8) -> None:
     fh.write(data)
 
 
-# "missing file" is slow (~40 s): the same fallback path as "flipped bytes", which runs by default.
-@pytest.mark.parametrize("damage", ["flipped bytes", pytest.param("missing file", marks=pytest.mark.slow)])
+# slow: a training run each. By default the other tests here check that a corrupt checkpoint is never used
+# (every-checkpoint-corrupt, partial and incomplete ones) and that evaluation falls back past a corrupt best.
+@pytest.mark.slow
+@pytest.mark.parametrize("damage", ["flipped bytes", "missing file"])
 def test_corrupt_latest_checkpoint_falls_back_and_says_so(tiny_root, reference, copy_of, capfd, damage):
   workdir = copy_of(reference)
   step_dir = os.path.join(workdir, "checkpoints", "8")

@@ -16,7 +16,9 @@ from typing import Optional, Sequence
 
 from flexloc_jax.lab.reproduce.plan import ROOT, Run
 
-SERIAL_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+# Only `--` flags: XLA stops reading XLA_FLAGS at a bare token (`intra_op_parallelism_threads=1`, a TensorFlow
+# option that used to stand here, silently dropped the device-count flag after it).
+SERIAL_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"
 LOG_NAME = "reproduce-log.jsonl"  # one JSON line per invocation, in OUT
 
 
