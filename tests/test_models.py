@@ -248,10 +248,11 @@ def test_skipping_dropped_modalities_changes_nothing(cond, image_backbone):
       return value, (model.global_gaussian(out, batch, mask), upd)
 
     results.append(jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"]))
-  # Two programs that sum in different orders: equal to float32 rounding of each leaf's largest value.
+  # Two programs that sum in different orders: equal up to float32 rounding of sums of terms as large as the
+  # largest value (a gradient that cancels to zero, e.g. a bias before a BatchNorm, is that rounding alone).
+  scale = max(1.0, max(float(np.abs(np.asarray(b)).max()) for b in jax.tree.leaves(results[1])))
   for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1])):
-    b = np.asarray(b)
-    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5 * max(1.0, float(np.abs(b).max())))
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5 * scale)
 
 
 def test_image_vit_backbone_rejects_indivisible_patch():
