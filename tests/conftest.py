@@ -46,7 +46,7 @@ from scipy.spatial.transform import Rotation
 
 
 def pytest_sessionfinish(session, exitstatus):
-  if _SESSION_CACHE is not None and not hasattr(session.config, "workerinput"):
+  if _SESSION_CACHE is not None:  # the process that made it (xdist workers inherit the variable)
     shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
 
 

@@ -3,7 +3,7 @@
   XLA_FLAGS="..." python -m flexloc_jax.lab.compile_probe [--variant=condconv] [--image_backbone=cnn] [--steps=10]
 
 Prints one JSON line: seconds to trace (lower) and to compile the jitted train step of the tiny config on
-zero inputs (no persistent compilation cache), and milliseconds per step after it. Run it once per flag set
+a random batch (no persistent compilation cache), and milliseconds per step after it. Run it once per flag set
 to compare them; the test suite's XLA flags (tests/conftest.py) were chosen this way.
 """
 from __future__ import annotations
@@ -28,6 +28,8 @@ def main(argv):
   import jax.numpy as jnp
   from flexloc_jax import config as config_lib
   from flexloc_jax import models
+  from flexloc_jax.data.batch import host_inputs
+  from flexloc_jax.lab.scaling import _random_batch
   from flexloc_jax.train import steps as steps_lib
   from flexloc_jax.train.state import TrainState, make_optimizer
   jax.config.update("jax_enable_compilation_cache", False)
@@ -36,12 +38,8 @@ def main(argv):
   model = models.build_model(cfg)
   variables = models.init_variables(model, jax.random.key(0), cfg)
   tx = make_optimizer(cfg, variables["params"], model.spec)
-  state = TrainState(jnp.int32(0), variables["params"], variables["batch_stats"], tx.init(variables["params"]))
-  b, n = cfg.train.batch_size, cfg.data.num_nodes
-  inputs, pose, mask = models.dummy_inputs(cfg, b)
-  batch = {**inputs, "pose7": pose, "modality_mask": mask, "valid": jnp.ones(b, bool),
-           "target": jnp.zeros((b, 2)), "node_rot": jnp.broadcast_to(jnp.eye(3), (b, n, 3, 3)),
-           "node_pos": jnp.zeros((b, n, 3))}
+  state = TrainState.create(variables, tx)
+  batch = {k: jnp.asarray(v) for k, v in host_inputs(_random_batch(cfg, cfg.train.batch_size)).items()}
   step = jax.jit(steps_lib.make_train_step(model, cfg, tx))
   t0 = time.perf_counter()
   lowered = step.lower(state, batch, jax.random.key(0))

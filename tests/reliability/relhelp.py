@@ -36,13 +36,13 @@ def train_cmd(workdir: str, root: str, *, kill_in_save: Optional[str] = None, **
            f"--workdir={workdir}"] + [f"--config.{k}={v}" for k, v in overrides(root, **train_overrides).items()])
 
 
-def env(kill_in_save: Optional[str] = None) -> dict:
-  """The subprocesses' environment: one XLA host device, as in this (the reference's) process, so that
-  bin/train and in-process runs execute the same program (bin/train would otherwise use one per core).
-  `kill_in_save`: "STEP:PHASE" for train_kill_in_save.py."""
+def env(kill_in_save: Optional[str] = None, devices: int = 1) -> dict:
+  """The subprocesses' environment: the session's XLA flags and `devices` XLA host devices (1: as in this, the
+  reference's, process, so that bin/train and in-process runs execute the same program; bin/train would
+  otherwise use one per core). `kill_in_save`: "STEP:PHASE" for train_kill_in_save.py."""
   flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
   out = dict(os.environ, PYTHONPATH=ROOT,
-             XLA_FLAGS=" ".join(flags + ["--xla_force_host_platform_device_count=1"]))
+             XLA_FLAGS=" ".join(flags + [f"--xla_force_host_platform_device_count={devices}"]))
   out.pop(KILL_IN_SAVE_ENV, None)
   if kill_in_save:
     out[KILL_IN_SAVE_ENV] = kill_in_save

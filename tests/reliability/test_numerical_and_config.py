@@ -130,7 +130,7 @@ def test_bin_train_config_faults_one_line(tiny_root, tmp_path):
   lines = unknown.stderr.strip().splitlines()
   assert unknown.returncode == 2 and len(lines) == 1, lines
   assert lines[0].startswith("error: unknown config key") and "lerning_rate" in lines[0]
-  four = dict(env(), XLA_FLAGS=env()["XLA_FLAGS"].replace("device_count=1", "device_count=4"), JAX_PLATFORMS="cpu")
+  four = dict(env(devices=4), JAX_PLATFORMS="cpu")
   indivisible = subprocess.run(train_cmd(workdir, tiny_root, batch_size=6), capture_output=True, text=True, env=four,
                                timeout=120)
   lines = indivisible.stderr.strip().splitlines()
