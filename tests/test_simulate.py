@@ -408,3 +408,31 @@ def test_show_frames_writes_a_png(tiny_dataset, tmp_path):
     assert f.read(8) == b"\x89PNG\r\n\x1a\n"
   with pytest.raises(ValueError, match="frame"):
     sim_show.show_frames(out, view="val01", frame=99, out_png=tmp_path / "g.png")
+
+
+def _azimuths_deg(view):
+  return np.array([math.degrees(math.atan2(p.position[0], p.position[2])) % 360 for p in view.nodes])
+
+
+def test_sector_placement_keeps_each_node_in_its_home_sector_and_uniform_does_not():
+  pl = simulate.PLACEMENTS["sectors"]
+  sectors = np.array([_azimuths_deg(v) for v in simulate.sample_views("cpu", 0, "sectors")])   # (V, 3)
+  off = (sectors - np.array(pl.home_deg) + 180) % 360 - 180
+  # Within the azimuth range, plus the small nudges that keep a node off the mats and walls.
+  assert np.all(np.abs(off) <= pl.azimuth_deg + 10), off
+  uniform = np.array([_azimuths_deg(v) for v in simulate.sample_views("cpu", 0, "uniform")])
+  # The rotated rig puts node 0 all around the track: its spread is far beyond one sector.
+  circ = lambda a: np.abs(np.mean(np.exp(1j * np.radians(a))))   # 1 = all at one azimuth, 0 = spread out
+  assert circ(sectors[:, 0]) > 0.9 and circ(uniform[:, 0]) < 0.6
+  with pytest.raises(ValueError, match="placement: unknown 'ring'"):
+    simulate.sample_views("cpu", 0, "ring")
+
+
+def test_a_dataset_of_another_placement_is_refused_with_one_line(tmp_path):
+  root = tmp_path / "data"
+  root.mkdir()
+  simulate.check_placement(str(root), "sectors")  # no views.json (real GDTM): nothing to check
+  (root / "views.json").write_text(json.dumps({"preset": "cpu", "views": []}))   # before placements: uniform
+  simulate.check_placement(str(root), "uniform")
+  with pytest.raises(ValueError, match="simulated with placement 'uniform'.*sim_placement=uniform"):
+    simulate.check_placement(str(root), "sectors")

@@ -32,6 +32,7 @@ import numpy as np
 
 from flexloc_jax.eval import kalman, metrics, report
 from flexloc_jax.eval.predict import POSES, jit_eval_step, modality_subsets, predict
+from flexloc_jax.data.subsets import train_view_frames
 from flexloc_jax.eval.runs import EVAL_SPLITS, Run, check_same_variant, load_run, open_eval_split
 from flexloc_jax.runtime import checkpointing
 from flexloc_jax.runtime.log import log
@@ -152,6 +153,10 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
     log(f"evaluate: {run_docs[-1]['label']}: " + ", ".join(
         f"{e} {s['view_average_cm']:.2f} cm" for e, s in stats["all"].items()))
   doc = _document(runs, run_docs, subset_stats, subset_no_input, subsets, split, split_data, pose, std_acc)
+  doc["constant"] = constant_baseline(config, data_root, run_docs[0]["frames"], view_names)
+  doc["definitions"]["constant"] = ("the best constant fitted on train: every frame predicted at the mean (x, z) "
+                                    "of the frames the first run trained on, with their covariance")
+  doc["definitions"]["r2"] = metrics.R2_DEFINITION
 
   # 5. Outputs.
   os.makedirs(out_dir, exist_ok=True)
@@ -165,6 +170,17 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   log(f"evaluate: {doc['headline']}: view average {report.fmt(agg['view_average_cm'])} cm; per view " +
       ", ".join(f"{v} {report.fmt(s['mean_cm'])}" for v, s in agg["views"].items()) + f"; outputs in {out_dir}")
   return doc
+
+
+def constant_baseline(config, data_root: Optional[str], frames: dict, view_names) -> dict:
+  """metrics.aggregate of the constant prediction (metrics.constant_prediction, fitted on the frames the run
+  trained on) on `frames`: the row every error table is read against."""
+  train = open_eval_split(config, "train", data_root)
+  trained = train_view_frames(config, train)[0]
+  target = np.asarray(train.arrays["target"][:])[trained]
+  mean, cov = metrics.constant_prediction(target, len(frames["target"]))
+  stats = metrics.per_view_stats(metrics.frame_metrics(mean, cov, frames["target"]), frames["view"], view_names)
+  return metrics.aggregate([stats])
 
 
 def test_checkpoint(model, config, workdir: str, split, template_variables, eval_step, mesh) -> dict:

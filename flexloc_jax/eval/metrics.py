@@ -4,8 +4,14 @@ Per frame: Euclidean error, 2-D Gaussian NLL (with log 2 pi), squared Mahalanobi
 all frames: mean, std (over frames), median and 90th percentile of the error, mean NLL, and the 1-sigma /
 2-sigma coverage = fraction of frames whose ground truth lies in the predicted Gaussian's 68.27% / 95.45%
 probability ellipse (Mahalanobis^2 <= chi^2_2 quantile -2 ln(1 - p) = 2.2957 / 6.1801). The view average is the
-mean of the per-view mean errors (the paper's "average" column). Seeds are combined as the mean and the sample
-standard deviation (ddof 1) of each run's value; with one run the std is null.
+mean of the per-view mean errors (the paper's "average" column). R^2 = 1 - sum |truth - prediction|^2 /
+sum |truth - mean truth|^2 over the frames in question (1: perfect, 0: no better than predicting their own
+mean position, below 0: worse); it tells a model that localizes from one that predicts a plausible constant,
+which the error alone does not. Seeds are combined as the mean and the sample standard deviation (ddof 1) of
+each run's value; with one run the std is null.
+
+The baseline every table is read against is `constant_prediction`: the mean and covariance of the frames a
+run trained on, predicted for every frame.
 
 Shape letters: F frames, N nodes, M modalities.
 """
@@ -23,7 +29,9 @@ COVERAGE_DEFINITION = (
     f"{100 * COVERAGE_P[0]:.2f}% / {100 * COVERAGE_P[1]:.2f}% probability ellipse (the mass of +-1 / +-2 sigma "
     f"of a 1-D normal), i.e. Mahalanobis^2 <= chi^2_2 quantile -2 ln(1 - p) = {COVERAGE_CHI2[0]:.4f} / "
     f"{COVERAGE_CHI2[1]:.4f}; a calibrated model gives {100 * COVERAGE_P[0]:.2f}% / {100 * COVERAGE_P[1]:.2f}%")
-STATS = ("mean_cm", "std_cm", "median_cm", "p90_cm", "nll", "coverage_1sigma", "coverage_2sigma")
+STATS = ("mean_cm", "std_cm", "median_cm", "p90_cm", "r2", "nll", "coverage_1sigma", "coverage_2sigma")
+R2_DEFINITION = ("R^2 = 1 - sum |truth - prediction|^2 / sum |truth - mean truth|^2 over the frames of the row "
+                 "(1 perfect; 0 no better than the frames' own mean position; below 0 worse)")
 
 
 def distance_metrics(mean, target) -> dict:
@@ -41,22 +49,45 @@ def per_view_distance(mean, target, view, view_names) -> dict:
 
 
 def frame_metrics(mean, cov, target) -> dict:
-  """Per frame (numpy, float64): Euclidean error (cm), 2-D Gaussian NLL, squared Mahalanobis distance."""
+  """Per frame (numpy, float64): Euclidean error (cm), 2-D Gaussian NLL, squared Mahalanobis distance, and
+  the truth itself (for R^2)."""
   mean, cov, target = (np.asarray(a, np.float64) for a in (mean, cov, target))
   diff = target - mean
   det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
   maha2 = np.einsum("fi,fij,fj->f", diff, np.linalg.inv(cov), diff)
   return {"error": np.linalg.norm(diff, axis=-1), "nll": 0.5 * (maha2 + np.log(det)) + math.log(2 * math.pi),
-          "maha2": maha2}
+          "maha2": maha2, "target": target}
+
+
+def r_squared(error: np.ndarray, target: np.ndarray) -> float | None:
+  """R^2 of predictions whose Euclidean errors are `error` (F,) against the truth `target` (F, 2) (module
+  docstring); None for fewer than 2 frames or truth without spread."""
+  if len(error) < 2:
+    return None
+  total = float(np.sum(np.square(target - target.mean(axis=0))))
+  return 1.0 - float(np.sum(np.square(error))) / total if total > 0 else None
+
+
+def constant_prediction(train_target: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndarray]:
+  """The constant baseline for `frames` frames: mean (frames, 2) = the mean of `train_target` (the (x, z) of
+  the frames trained on; NaN rows ignored), the least-squares best constant, and cov (frames, 2, 2) their
+  covariance, so that its NLL and coverage are those of a calibrated constant."""
+  t = np.asarray(train_target, np.float64)
+  t = t[np.all(np.isfinite(t), axis=-1)]
+  if len(t) < 2:
+    raise ValueError(f"constant baseline: {len(t)} finite train targets; expected at least 2")
+  mean, cov = t.mean(axis=0), np.cov(t, rowvar=False) + np.eye(2)
+  return np.broadcast_to(mean, (frames, 2)).copy(), np.broadcast_to(cov, (frames, 2, 2)).copy()
 
 
 def error_stats(m: dict, rows=None) -> dict:
   """Summary statistics of `frame_metrics` output (restricted to `rows`, a bool mask, when given)."""
-  err, nll, maha2 = (m[k] if rows is None else m[k][rows] for k in ("error", "nll", "maha2"))
+  err, nll, maha2, target = (m[k] if rows is None else m[k][rows] for k in ("error", "nll", "maha2", "target"))
   if len(err) == 0:
     return {"frames": 0, **{k: None for k in STATS}}
   return {"frames": int(len(err)), "mean_cm": float(err.mean()), "std_cm": float(err.std()),
-          "median_cm": float(np.median(err)), "p90_cm": float(np.percentile(err, 90)), "nll": float(nll.mean()),
+          "median_cm": float(np.median(err)), "p90_cm": float(np.percentile(err, 90)),
+          "r2": r_squared(err, target), "nll": float(nll.mean()),
           "coverage_1sigma": float(np.mean(maha2 <= COVERAGE_CHI2[0])),
           "coverage_2sigma": float(np.mean(maha2 <= COVERAGE_CHI2[1]))}
 

@@ -194,16 +194,23 @@ def markdown(doc: dict) -> str:
     lines.append("")
     lines.append("Mean Euclidean error (cm) on the ground plane, mean ± std over runs (Table I layout).")
     lines.append("")
-    lines.append("| " + " | ".join(views + ["average"]) + " |")
-    lines.append("|" + "---|" * (len(views) + 1))
-    lines.append("| " + " | ".join([fmt(agg["views"][x]["mean_cm"]) for x in views] +
-                                   [f"**{fmt(agg['view_average_cm'])}**"]) + " |")
+    const = doc.get("constant")
+    lines.append("| model | " + " | ".join(views + ["average", "R² (all frames)"]) + " |")
+    lines.append("|---|" + "---|" * (len(views) + 2))
+    lines.append(f"| {est} | " + " | ".join([fmt(agg["views"][x]["mean_cm"]) for x in views] +
+                                            [f"**{fmt(agg['view_average_cm'])}**", fmt(agg["overall"]["r2"])]) + " |")
+    if const:
+      lines.append("| constant | " + " | ".join([fmt(const["views"][x]["mean_cm"]) for x in views] +
+                                              [fmt(const["view_average_cm"]), fmt(const["overall"]["r2"])]) + " |")
     lines.append("")
-    lines.append("| view | frames | mean cm | std cm | median cm | p90 cm | NLL | 1σ cov. | 2σ cov. |")
-    lines.append("|---|---|---|---|---|---|---|---|---|")
+    if const:
+      lines.append(f"constant: {doc['definitions']['constant']}.")
+      lines.append("")
+    lines.append("| view | frames | mean cm | std cm | median cm | p90 cm | R² | NLL | 1σ cov. | 2σ cov. |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
     for name, s in list(agg["views"].items()) + [("all frames", agg["overall"])]:
       lines.append(f"| {name} | {fmt(s['frames'], 0)} | {fmt(s['mean_cm'])} | {fmt(s['std_cm'])} | "
-                   f"{fmt(s['median_cm'])} | {fmt(s['p90_cm'])} | {fmt(s['nll'])} | "
+                   f"{fmt(s['median_cm'])} | {fmt(s['p90_cm'])} | {fmt(s['r2'])} | {fmt(s['nll'])} | "
                    f"{fmt(s['coverage_1sigma'], 1, True)} | {fmt(s['coverage_2sigma'], 1, True)} |")
     lines.append("")
   lines.append("## Modality subsets")

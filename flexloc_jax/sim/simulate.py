@@ -3,9 +3,10 @@
   from flexloc_jax.sim import simulate
   summary = simulate.simulate_dataset("data/synthetic-cpu", preset="cpu", seed=0)
   views = simulate.sample_views("cpu", seed=0)     # the view plan alone (poses, splits), no rendering
+  simulate.simulate_dataset("data/synthetic-cpu-uniform", preset="cpu", placement="uniform")
   simulate.benchmark("cpu", frames=150)           # prints {"simulator.frames_per_s": ...}
 
-or `bin/simulate --out=DIR [--preset=tiny|cpu|paper] [--seed=N]`. The dataset root holds `train/`, `val/`,
+or `bin/simulate --out=DIR [--preset=tiny|cpu|paper] [--placement=sectors|uniform] [--seed=N]`. The dataset root holds `train/`, `val/`,
 `test/` (GDTM splits, written with `flexloc_jax.data.gdtm.SplitWriter`) and `views.json`.
 
 What is simulated (DESIGN.md "Synthetic GDTM simulator"; geometry and axis conventions in `sim_scene`,
@@ -13,9 +14,11 @@ radar and audio in `sim_sensors`, motions in `sim_motion`):
 - A lab room (walls ~3 m out with a door, a whiteboard, panels, a cabinet, ceiling lights) with a 3.0 x 3.6 m
   track of dark foam mats (seams) and two loops of white tape on a lighter concrete floor; one box car
   (0.30 x 0.15 x 0.12 m, red or green) following the lane or a random smooth path.
-- Per view, three sensor nodes around the track (2-3 m from the centre, 0.6-1.4 m high, yaw up to 35 deg
-  off the centre, pitched down 10-35 deg, roll up to 4 deg), each with a camera, a depth camera, a radar and
-  a 4-mic array at the node position, all derived from the scene geometry and the node pose.
+- Per view, three sensor nodes around the track (2-3 m from the centre, 0.6-1.4 m high, yawed off facing
+  the centre, pitched down 10-35 deg, roll up to 4 deg), each with a camera, a depth camera, a radar and
+  a 4-mic array at the node position, all derived from the scene geometry and the node pose. `placement`
+  (PLACEMENTS) says where around the track: 'sectors' (the default) keeps each node in a home sector of the
+  room, as a lab's nodes are moved between experiments; 'uniform' rotates the whole rig at random per view.
 - Streams, per 66 ms tick (13-digit ms keys; every view is its own time range, a day apart, like separate
   GDTM experiments; the views of a split are merged into one split directory):
   camera (ZED, BGR JPEG, 100 deg HFoV), colour-mapped depth (L515, 70 deg HFoV, JET), audio (1056 x 6,
@@ -76,13 +79,65 @@ DISSIMILARITY_RULE = (
     "every val/test view differs from every train view (and every test view from every val view) by a pose "
     f"distance >= {DISSIMILAR_MIN_M} m, the pose distance being the mean node-position distance (metres) under "
     "the one-to-one node matching that minimises it")
-# Node placement (DESIGN.md): ring distance, height, yaw offset from looking at the centre, pitch, roll.
+# Node placement: ring distance, height, yaw offset from looking at the centre, pitch, roll.
 NODE_DISTANCE_M = (2.0, 3.0)
 NODE_HEIGHT_M = (0.6, 1.4)
 NODE_YAW_OFFSET_DEG = 35.0
 NODE_PITCH_DEG = (10.0, 35.0)
 NODE_ROLL_DEG = 4.0
 NODE_MIN_SEPARATION_DEG = 60.0      # Nodes of one view are at least this far apart around the track.
+
+
+@dataclasses.dataclass(frozen=True)
+class Placement:
+  """How the three nodes of a view are placed around the track.
+
+  `home_deg` None: the rig is rotated uniformly at random per view (node k at base + 120 k degrees, each
+  +-`azimuth_deg`), so a node's position says nothing about where it was in another view. Otherwise node k
+  keeps a home sector of the room, centred at azimuth `home_deg[k]` (seen from the track centre, 0 = +z,
+  90 = +x), and each view moves it within +-`azimuth_deg` of home. That is how physical nodes move between
+  the experiments of one lab (GDTM: the nodes stand on the same sides of the track, shifted, raised and
+  turned per experiment), and why a model that never sees the pose still transfers partly to new views.
+  Within its azimuth each node draws its distance from the centre, height, yaw offset from facing the
+  centre, pitch and roll from the NODE_* ranges.
+  """
+  name: str
+  home_deg: tuple | None
+  azimuth_deg: float
+  yaw_offset_deg: float = NODE_YAW_OFFSET_DEG
+
+
+PLACEMENTS = {
+    # The default family: each node in its own sector (the width calibrated in docs/FINDINGS.md).
+    "sectors": Placement("sectors", (30.0, 150.0, 270.0), 30.0, 25.0),
+    # The stress test: the whole rig rotated uniformly per view (a pose-blind model is at chance).
+    "uniform": Placement("uniform", None, 35.0),
+}
+DEFAULT_PLACEMENT = "sectors"
+
+
+def get_placement(placement: str) -> Placement:
+  """The Placement named `placement`; ValueError naming the choices otherwise."""
+  if placement not in PLACEMENTS:
+    raise ValueError(f"placement: unknown {placement!r}; expected one of {', '.join(PLACEMENTS)}")
+  return PLACEMENTS[placement]
+
+
+def check_placement(root: str, placement: str) -> None:
+  """Refuses a simulated dataset at `root` whose views.json records another placement than `placement`
+  (one written before placements existed was 'uniform'). Roots without views.json (real GDTM) pass."""
+  path = os.path.join(root, "views.json")
+  if not os.path.isfile(path):
+    return
+  try:
+    with open(path) as fh:
+      recorded = json.load(fh).get("placement", "uniform")
+  except (OSError, ValueError, AttributeError) as e:
+    raise ValueError(f"{path}: unreadable views.json ({e})") from None
+  if recorded != placement:
+    raise ValueError(f"{root}: simulated with placement {recorded!r} (views.json), but data.sim_placement is "
+                     f"{placement!r}; remove the directory to simulate it again, or set "
+                     f"--config.data.sim_placement={recorded}")
 NODE_MAT_CLEARANCE_M = 0.2          # Nodes stand at least this far outside the mats ...
 NODE_WALL_CLEARANCE_M = 0.3         # ... and this far from the walls.
 DROPOUT_FRAMES_MEAN = 600.0         # Mocap dropouts: on average one event per this many frames ...
@@ -172,12 +227,16 @@ def _inside_room_ok(x: float, z: float) -> bool:
   return outside_mats and inside_walls
 
 
-def sample_node_poses(rng: np.random.Generator) -> tuple:
-  """Three node poses around the track (DESIGN.md ranges), at least 60 deg apart as seen from the centre."""
+def sample_node_poses(rng: np.random.Generator, placement: str = DEFAULT_PLACEMENT) -> tuple:
+  """Three node poses around the track by `placement` (PLACEMENTS), at least 60 deg apart as seen from the
+  centre, outside the mats and clear of the walls."""
+  pl = get_placement(placement)
+  home = np.radians(pl.home_deg) if pl.home_deg is not None else None
   while True:
-    base = rng.uniform(0, 2 * math.pi)
-    az = base + np.radians([0.0, 120.0, 240.0]) + np.radians(rng.uniform(-35, 35, 3))
-    gaps = np.degrees(np.diff(np.sort(np.mod(az, 2 * math.pi)), append=np.sort(np.mod(az, 2 * math.pi))[0] + 2 * math.pi))
+    centre = home if home is not None else rng.uniform(0, 2 * math.pi) + np.radians([0.0, 120.0, 240.0])
+    az = centre + np.radians(rng.uniform(-pl.azimuth_deg, pl.azimuth_deg, 3))
+    ring = np.sort(np.mod(az, 2 * math.pi))
+    gaps = np.degrees(np.diff(ring, append=ring[0] + 2 * math.pi))
     if gaps.min() < NODE_MIN_SEPARATION_DEG:
       continue
     poses = []
@@ -191,7 +250,7 @@ def sample_node_poses(rng: np.random.Generator) -> tuple:
       else:
         break
       y = rng.uniform(*NODE_HEIGHT_M)
-      yaw = math.atan2(-x, -z) + math.radians(rng.uniform(-NODE_YAW_OFFSET_DEG, NODE_YAW_OFFSET_DEG))
+      yaw = math.atan2(-x, -z) + math.radians(rng.uniform(-pl.yaw_offset_deg, pl.yaw_offset_deg))
       pitch = math.radians(rng.uniform(*NODE_PITCH_DEG))
       roll = math.radians(rng.uniform(-NODE_ROLL_DEG, NODE_ROLL_DEG))
       poses.append(sim_scene.NodePose(np.array([x, y, z]), sim_scene.node_rotation(yaw, pitch, roll)))
@@ -228,16 +287,18 @@ def check_dissimilarity(views: Sequence[ViewSpec]) -> dict:
   return out
 
 
-def sample_views(preset: str = "cpu", seed: int = 0) -> list[ViewSpec]:
-  """The dataset's view plan (no rendering): train, then val, then test views, satisfying the rule."""
+def sample_views(preset: str = "cpu", seed: int = 0, placement: str = DEFAULT_PLACEMENT) -> list[ViewSpec]:
+  """The dataset's view plan (no rendering): train, then val, then test views, satisfying the rule, their
+  nodes placed by `placement` (PLACEMENTS)."""
   p = get_preset(preset)
+  get_placement(placement)
   views: list[ViewSpec] = []
   index = 0
   for split in SPLITS:
     for k in range(p.views[split]):
       rng = _rng(seed, index, 0, _PLAN)
       for _ in range(10_000):
-        nodes = sample_node_poses(rng)
+        nodes = sample_node_poses(rng, placement)
         candidate = dataclasses.replace(_PLACEHOLDER, nodes=nodes)
         if all(pose_distance(candidate, v) >= DISSIMILAR_MIN_M for v in views if v.split in _must_differ(split)):
           break
@@ -507,7 +568,7 @@ class _Progress:
 
 # ----------------------------------------------------------------------------------------- the dataset
 def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool = True,
-                     workers: int | None = None) -> dict:
+                     workers: int | None = None, placement: str = DEFAULT_PLACEMENT) -> dict:
   """Simulates a whole dataset into `out_dir` (train/ val/ test/ + views.json); returns a summary dict.
 
   Builds into a hidden temporary sibling and renames it at the end, so an interrupted run leaves nothing
@@ -519,7 +580,7 @@ def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool
   out_dir = os.path.abspath(os.fspath(out_dir))
   if os.path.lexists(out_dir):
     raise FileExistsError(f"{out_dir}: already exists; refusing to overwrite it (remove it or choose another --out)")
-  views = sample_views(preset, seed)
+  views = sample_views(preset, seed, placement)
   min_dist = check_dissimilarity(views)
   parent, name = os.path.split(out_dir)
   os.makedirs(parent, exist_ok=True)
@@ -575,6 +636,7 @@ def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool
     doc = {
         "seed": int(seed),
         "preset": preset,
+        "placement": placement,
         "dissimilarity_rule": DISSIMILARITY_RULE,
         "camera_hw": list(p.camera_hw),
         "depth_hw": list(p.depth_hw),
@@ -599,7 +661,7 @@ def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool
     return max(vals) if vals else None
 
   return {
-      "out_dir": out_dir, "preset": preset, "seed": int(seed), "workers": workers,
+      "out_dir": out_dir, "preset": preset, "placement": placement, "seed": int(seed), "workers": workers,
       "views": {s: p.views[s] for s in SPLITS},
       "frames": {s: sum(v.num_frames for v in views if v.split == s) for s in SPLITS},
       "seconds": round(wall, 2), "frames_per_s": round(total_frames / wall, 1),
