@@ -143,3 +143,19 @@ print(bench._flops(compiled), bench._flops(compiled, mesh.size))
   assert res.returncode == 0, res.stderr[-2000:]
   one_device, total = (float(x) for x in res.stdout.split())
   assert total == 2 * 256 * 128 * 64 and one_device == total / 2
+
+
+def test_the_accelerator_section_says_why_it_is_skipped_on_a_cpu():
+  assert bench.accelerator() == {"skipped": "no accelerator: jax's backend is cpu"}
+
+
+@pytest.mark.slow  # five tiny train-step compiles
+def test_the_accelerator_section_measures_both_dtypes_when_forced_on_a_cpu():
+  out = bench.accelerator("tiny", batch=4, steps=2, force=True)
+  assert set(out["train"]) == {"condconv_float32", "condconv_bfloat16", "early_float32", "early_bfloat16",
+                               "condconv_float32_winograd"}
+  for key, t in out["train"].items():
+    assert t["samples_per_s"] > 0 and t["flops_per_step"] > 0 and t["compile_s"] > 0
+    assert t["compute_dtype"] == ("bfloat16" if "bfloat16" in key else "float32")
+  assert out["train"]["condconv_float32_winograd"]["resnet_conv"] == "winograd"
+  assert out["bfloat16_over_float32"]["condconv"] > 0 and out["winograd_over_default"] > 0

@@ -62,12 +62,12 @@ def test_train_view_frames_selects_views_and_holds_out_the_last_frames():
 def test_plan_quick_full_overrides_and_commands(tmp_path):
   default = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False)
   assert {"early", "condconv", "cln", "both", "late", "pose_token", "cross_attention", "condconv-nodropout",
-          "condconv-nopretrain", "cln-nopretrain", "early-1view"} == {r.row.name for r in default}
+          "condconv-nopretrain", "cln-nopretrain", "early-1view", "early-sameview"} == {r.row.name for r in default}
   full = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False, steps_study=True)
   assert {r.row.name for r in full} - {r.row.name for r in default} == {"early-3x", "cln-3x"}  # opt-in rows
   named = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=False, variants=["cln-3x"])
   assert [r.name for r in named] == ["cln-3x-seed0"]  # naming an opt-in row runs it
-  per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN}
+  per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN if r.study != "batchnorm"}
   assert len(full) == sum(per_row.values()) and per_row["condconv"] == 3 and per_row["early-1view"] == 1
   plan_steps, plan_pre = reproduce.STEPS["cpu"]["full"]
   assert all(r.steps == plan_steps * (3 if r.row.name.endswith("-3x") else 1) for r in full)
@@ -82,6 +82,7 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   assert cmd[0] == sys.executable and cmd[1].endswith("bin/train")
   assert "--config.data.train_views=(0,)" in cmd and "--config.train.num_steps=7" in cmd
   assert "--config.train.eval_every=7" in cmd  # the one-view model: no model selection on unseen views
+  assert "--config.train.eval_every=1" in nodrop.train_command()  # the others: 10 validations (7 steps: each)
   assert one_view.row.splits == ("test", "heldout")
   # Params / MACs (summary.json) once per main row: its first seed's test evaluation; the others skip it.
   assert all("--nosummary" in one_view.eval_command(s) for s in one_view.row.splits)
@@ -227,6 +228,34 @@ def test_reproduce_whole_plan_at_tiny_size_with_resume(tmp_path):
   assert more.returncode == 0, more.stderr[-3000:]
   assert "from step 2" in open(os.path.join(out, "runs", "early-seed0", "train.log")).read()
   assert json.load(open(os.path.join(out, "runs", "early-seed0", "results.json")))["steps"] == 3
+
+
+@pytest.mark.slow
+def test_calibration_ratios_come_from_the_same_view_and_unseen_view_evaluations(tmp_path):
+  """The benchmark's calibration check (early fusion's unseen-view over same-view error) and the one-view
+  degradation are computed from the runs' own bin/evaluate reports, held-out frames and test views alike."""
+  out, data = str(tmp_path / "out"), str(tmp_path / "data")
+  res = _reproduce(out, data, "--variants=early-sameview,early-1view")
+  assert res.returncode == 0, res.stderr[-3000:]
+  doc = json.load(open(os.path.join(out, "report.json")))
+  text = open(os.path.join(out, "REPORT.md")).read()
+
+  def average(name, split):
+    ev = json.load(open(os.path.join(out, "runs", f"{name}-seed0", f"eval-{split}", "report.json")))
+    return ev["runs"][0]["estimators"][ev["headline"]]["view_average_cm"], ev
+
+  same, ev_same = average("early-sameview", "heldout")
+  new, _ = average("early-sameview", "test")
+  assert set(ev_same["availability"]) == {"train00", "train01", "train02", "train03"}  # every train view
+  claim = next(c for c in doc["claims"] if "same-view error about" in c["claim"])
+  assert claim["value"].startswith(f"{new / same:.2f} ")
+  one = next(c for c in doc["claims"] if "one-view" in c["claim"])
+  one_same, _ = average("early-1view", "heldout")
+  one_new, _ = average("early-1view", "test")
+  assert one["value"] == f"{one_new / one_same:.2f}x"
+  assert "## The paper's claims on this benchmark" in text and claim["claim"] in text
+  # Runs the claims need but this invocation did not train are reported as missing, not guessed.
+  assert next(c for c in doc["claims"] if c["claim"].startswith("condconv at least"))["holds"] is None
 
 
 def test_a_signal_is_forwarded_to_the_children_and_no_new_child_starts(tmp_path):

@@ -35,11 +35,13 @@ R2_DEFINITION = ("R^2 = 1 - sum |truth - prediction|^2 / sum |truth - mean truth
 
 
 def distance_metrics(mean, target) -> dict:
-  """Mean/median distance (cm) and the reference's median per-sample MSE (element sorted[n // 2])."""
+  """Mean/median distance (cm), the reference's median per-sample MSE (element sorted[n // 2]) and R^2."""
+  mean, target = np.asarray(mean, np.float64), np.asarray(target, np.float64)
   dist = np.linalg.norm(mean - target, axis=-1)
   mse = np.mean((mean - target) ** 2, axis=-1)
   return {"mean_dist_cm": float(dist.mean()), "median_dist_cm": float(np.median(dist)),
-          "median_mse": float(np.sort(mse)[len(mse) // 2]), "frames": int(len(dist))}
+          "median_mse": float(np.sort(mse)[len(mse) // 2]), "r2": r_squared(dist, target),
+          "frames": int(len(dist))}
 
 
 def per_view_distance(mean, target, view, view_names) -> dict:

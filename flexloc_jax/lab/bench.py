@@ -35,6 +35,10 @@ Everything is measured in one run on this machine, and every ratio is measured s
                              (winograd, dropped conv encoders skipped), stepped in turn
   pipeline.batches_per_s     BatchIterator (cpu dataset, train split) against train_consumes_batches_per_s
   peak_rss_mb                peak resident memory of this process (it ran all the train steps above)
+  accelerator                on a GPU or TPU backend (`skipped` on a CPU): condconv and early train steps at
+                             paper size, batch 32, in float32 and bfloat16 (`train.compute_dtype`), with the
+                             backend's default convolutions and (condconv) Winograd's; samples/s, MFU against
+                             the same dtype's matmul peak, compile time, and the bf16 and Winograd ratios
   peer.resnet18_ours_over_torch   paper-size ResNet-18 fwd + bwd at batch 4 (3x270x480), ours (batch sharded
                              over the host devices, as the train step) / torch 2.13 CPU, when torch is
                              installed (`pip install -e '.[torch]'`); also unsharded (`..._one_device`)
@@ -101,9 +105,9 @@ def _flops(compiled, devices: int = 1) -> float:
   return float(cost.get("flops", 0.0)) * devices
 
 
-def matmul_peak(n: int = 2048, reps: int = 10) -> float:
-  """Best FLOP/s of a jitted dense f32 (n x n) @ (n x n) matmul."""
-  a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+def matmul_peak(n: int = 2048, reps: int = 10, dtype=jnp.float32) -> float:
+  """Best FLOP/s of a jitted dense (n x n) @ (n x n) matmul in `dtype` (default float32)."""
+  a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32).astype(dtype)
   f = jax.jit(lambda x, y: x @ y)
   _block(f(a, a))
   best = float("inf")
@@ -131,10 +135,13 @@ class _Variant:
   """One variant's state, compiled step and batch, on the default mesh (the trainer's setup chain,
   `setup.create`)."""
 
-  def __init__(self, name: str, size: str, batch_size: int, model_overrides: dict | None = None):
+  def __init__(self, name: str, size: str, batch_size: int, model_overrides: dict | None = None,
+               train_overrides: dict | None = None):
     cfg = config_lib.get_config(VARIANTS[name], size)
     for key, value in (model_overrides or {}).items():
       cfg.model[key] = value
+    for key, value in (train_overrides or {}).items():
+      cfg.train[key] = value
     cfg.train.batch_size = cfg.train.eval_batch_size = batch_size
     self.name, self.cfg, self.batch_size = name, cfg, batch_size
     self.mesh = sharding.make_mesh(cfg)
@@ -587,6 +594,50 @@ def resnet_conv(size: str, steps: int = 8) -> dict:
           "xla_over_winograd": med["xla"] / med["winograd"]}
 
 
+ACCELERATOR = {"size": "paper", "batch": 32, "steps": 8}  # the accelerator section's default workload
+
+
+def accelerator(size: str = ACCELERATOR["size"], batch: int = ACCELERATOR["batch"],
+                steps: int = ACCELERATOR["steps"], force: bool = False) -> dict:
+  """The train step on whatever accelerator jax sees (skipped on a CPU backend unless `force`): condconv and
+  early at `size` and batch `batch`, in float32 and in bfloat16 (`train.compute_dtype`), each with the
+  backend's default convolutions (`resnet_conv=auto`: XLA's off the CPU); condconv also with Winograd convs,
+  the CPU's choice. Stepped in turn on the same dropout draws: mean and full-step times, samples/s, MFU
+  against the matmul peak of the same dtype, compile time."""
+  backend = jax.default_backend()
+  if backend == "cpu" and not force:
+    return {"skipped": "no accelerator: jax's backend is cpu"}
+  device = jax.devices()[0]
+  peaks = {"float32": matmul_peak(4096 if backend != "cpu" else 512),
+           "bfloat16": matmul_peak(4096 if backend != "cpu" else 512, dtype=jnp.bfloat16)}
+  cases = {f"{name}_{dtype}": (name, dtype, {}) for name in ("condconv", "early") for dtype in peaks}
+  cases["condconv_float32_winograd"] = ("condconv", "float32", {"resnet_conv": "winograd"})
+  variants = {}
+  for key, (name, dtype, model) in cases.items():
+    log(f"accelerator: compiling {key} (size {size}, batch {batch})")
+    variants[key] = _Variant(name, size, batch, model, {"compute_dtype": dtype})
+  m = len(next(iter(variants.values())).cfg.data.modalities)
+  keep_prob = next(iter(variants.values())).cfg.train.modality_keep_prob
+  times = _step_in_turn(variants, steps)
+  full = {k: [] for k in variants}
+  for k in full_keep_keys(m, keep_prob, max(2, steps // 4)):
+    for n, v in variants.items():
+      full[n].append(v.step(k))
+  out = {"backend": backend, "device_kind": getattr(device, "device_kind", str(device)),
+         "devices": jax.device_count(), "size": size, "batch_size": batch, "steps": steps,
+         "matmul_peak_flops": peaks, "train": {}}
+  for key, (name, dtype, _) in cases.items():
+    v, mean, fmed = variants[key], float(np.mean(times[key])), float(np.median(full[key]))
+    out["train"][key] = {"samples_per_s": batch / mean, "mean_step_s": mean, "full_step_s": fmed,
+                         "compile_s": v.compile_s, "flops_per_step": v.flops, "mfu": v.flops / fmed / peaks[dtype],
+                         "resnet_conv": v.model.spec.resnet_conv, "compute_dtype": dtype}
+  t = out["train"]
+  out["bfloat16_over_float32"] = {n: t[f"{n}_float32"]["mean_step_s"] / t[f"{n}_bfloat16"]["mean_step_s"]
+                                  for n in ("condconv", "early")}
+  out["winograd_over_default"] = t["condconv_float32_winograd"]["mean_step_s"] / t["condconv_float32"]["mean_step_s"]
+  return out
+
+
 def _auto_mesh():
   """A `data` mesh over every device with an Auto axis, as `sharding.make_mesh` builds by default."""
   return jax.make_mesh((len(jax.devices()),), ("data",), axis_types=(AxisType.Auto,))
@@ -650,7 +701,8 @@ def bench_peer(reps: int = 5) -> dict:
 
 
 def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pipeline_check: bool = True,
-        profile_parts: bool = True, variants=tuple(VARIANTS), on_partial=None) -> dict:
+        profile_parts: bool = True, variants=tuple(VARIANTS), on_partial=None,
+        accelerator_section: bool = True) -> dict:
   """Runs the benchmark; `on_partial(out)`, if given, is called with the results so far after each section
   (the matmul peak, each size, the pipeline, the peer), so a run that dies late keeps what it measured."""
   steps = {**STEPS, **(steps or {})}
@@ -691,6 +743,10 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
     log("input pipeline")
     consumes = out["cpu"]["train"]["condconv"]["samples_per_s"] / BATCH["cpu"]
     out["pipeline"] = bench_pipeline(consumes)
+    partial(out)
+  if accelerator_section:
+    log("accelerator section")
+    out["accelerator"] = accelerator()
     partial(out)
   if peer:
     log("peer: ResNet-18 against torch")

@@ -47,6 +47,11 @@ PLAN = (
     # 20% of that view and on the unseen test views; no model selection on the (unseen) validation views.
     PlanRow("early-1view", "early", "motivation", (("data.train_views", (0,)), ("data.train_fraction", 0.8)),
             seeds="one", splits=("test", "heldout"), select_last=True),
+    # Calibration of the benchmark: early fusion on the first 80% of every train view's frames, tested on the
+    # held-out 20% (the same views) and on the unseen test views. On GDTM the unseen views cost early fusion
+    # about 2x its same-view error; the placement family is calibrated to that ratio (docs/FINDINGS.md).
+    PlanRow("early-sameview", "early", "calibration", (("data.train_fraction", 0.8),), seeds="one",
+            splits=("test", "heldout")),
     # Training length: early fusion and CLN at 3x the steps. At the plan's steps CLN had not separated from
     # early fusion; is it undertrained (CLN's pose pathway, two scalars per norm, learns slowly)?
     # Opt-in (--steps_study): ~9 min a run on 2 cores (the two together 9m40s at --jobs=2, 2026-12-17).
@@ -68,6 +73,7 @@ STEPS = {
     "paper": {"full": (100_000, 3000), "quick": (2000, 100)},
 }
 FULL_SEEDS = 3
+VALIDATIONS = 10  # validations per run (model selection on the val views)
 
 
 @dataclasses.dataclass
@@ -92,9 +98,9 @@ class Run:
     # Every run of the reproduction shares one pretraining cache (files keyed by what they depend on, so the
     # variants of one seed pretrain each backbone once; train.pretrain_backbones).
     out["pretrain.cache_dir"] = os.path.join(os.path.dirname(os.path.dirname(self.workdir)), "pretrain-cache")
+    # Validation VALIDATIONS times a run, the best checkpoint on the val views selected (select_last: once).
+    out["train.eval_every"] = self.steps if self.row.select_last else max(1, self.steps // VALIDATIONS)
     out.update(dict(self.row.overrides))
-    if self.row.select_last:
-      out["train.eval_every"] = self.steps
     return out
 
   def train_command(self) -> list:
@@ -125,7 +131,7 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
               pretrain_steps: Optional[int] = None, variants: Sequence[str] = (),
               data_root: Optional[str] = None, steps_study: bool = False) -> list:
   """The runs of `PLAN` (restricted to the row names in `variants`, when given) for `seeds` seeds. Opt-in
-  rows are included with `steps_study` or when `variants` names them."""
+  rows are included when `variants` names them, the training-length rows also with `steps_study`."""
   if size not in SIZES:
     raise ValueError(f"--size={size}: expected one of {', '.join(SIZES)}")
   if seeds < 1:
@@ -143,7 +149,7 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
   for row in PLAN:
     if (variants and row.name not in variants) or (quick and row.steps_factor != 1):
       continue
-    if row.opt_in and not steps_study and row.name not in variants:
+    if row.opt_in and not (steps_study and row.study == "steps") and row.name not in variants:
       continue
     for seed in (range(seeds) if row.seeds == "all" else (0,)):
       runs.append(Run(row, seed, os.path.join(out, "runs", f"{row.name}-seed{seed}"), size, steps * row.steps_factor,

@@ -97,25 +97,52 @@ def collect(runs: Sequence[Run], outcomes: Optional[dict] = None) -> dict:
           "subsets": {name: sub["estimators"][headline]["view_average_cm"]["mean"]
                       for name, sub in doc["modality_subsets"].items()},
           "frames": stats["overall"]["frames"],
+          "r2": stats["overall"].get("r2"),
+          "coverage_1sigma": stats["overall"]["coverage_1sigma"],
+          "coverage_2sigma": stats["overall"]["coverage_2sigma"],
+          "constant": _constant_of(doc),
       }
       if split == "test":
         r["summary"] = _read_json(os.path.join(run.eval_dir(split), "summary.json"))
         r["errors"] = _read_errors(os.path.join(run.eval_dir(split), "predictions.csv"), headline)
-        r["spread"] = _read_spread(os.path.join(run.eval_dir(split), "predictions.csv"), headline)
     r["train_dist_end"] = _train_dist_end(os.path.join(run.workdir, "metrics.jsonl"))
+    r["val_curve"] = _val_curve(os.path.join(run.workdir, "metrics.jsonl"))
     entry["runs"].append(r)
   return rows
 
 
-def _read_spread(path: str, estimator: str) -> dict:
-  """RMS distance of the predictions (and of the ground truth) from their own mean over the test frames, cm:
-  a model that ignores its inputs predicts nearly the same point everywhere (spread ~0)."""
-  with open(path, newline="") as fh:
-    rows = [r for r in csv.DictReader(fh) if r["estimator"] == estimator]
-  pred = np.asarray([[float(r["pred_x_cm"]), float(r["pred_z_cm"])] for r in rows])
-  gt = np.asarray([[float(r["gt_x_cm"]), float(r["gt_z_cm"])] for r in rows])
-  rms = lambda a: float(np.sqrt(np.mean(np.sum((a - a.mean(0)) ** 2, -1)))) if len(a) else float("nan")
-  return {"pred_cm": rms(pred), "gt_cm": rms(gt)}
+def _constant_of(doc: dict) -> Optional[dict]:
+  """The constant baseline's view average and R^2 in an eval report.json (None in reports from before it)."""
+  c = doc.get("constant")
+  if not c:
+    return None
+  return {"average": c["view_average_cm"]["mean"], "r2": c["overall"]["r2"]["mean"]}
+
+
+def _val_curve(path: str) -> list:
+  """[(step, val mean distance cm, val R^2 or None)] of a run's validations, in step order."""
+  try:
+    with open(path) as fh:
+      rows = [json.loads(line) for line in fh if line.strip()]
+  except (OSError, ValueError):
+    return []
+  out = {int(r["step"]): (int(r["step"]), float(r["mean_dist_cm"]), r.get("r2"))
+         for r in rows if r.get("kind") == "val" and "mean_dist_cm" in r}
+  return [out[k] for k in sorted(out)]
+
+
+def val_plateau(curve: Sequence, tail: float = 0.3) -> Optional[dict]:
+  """Has validation flattened? The best val error up to the step at (1 - tail) of the run against the best
+  over the whole run: `improvement_pct` is how much the last `tail` of the steps still improved it."""
+  if len(curve) < 2:
+    return None
+  last = curve[-1][0]
+  before = [d for step, d, _ in curve if step <= (1 - tail) * last]
+  if not before:
+    return None
+  best_before, best = min(before), min(d for _, d, _ in curve)
+  return {"validations": len(curve), "best_before_cm": best_before, "best_cm": best,
+          "improvement_pct": 100.0 * (best_before - best) / best_before}
 
 
 def _train_dist_end(path: str) -> Optional[float]:
@@ -140,8 +167,14 @@ def _agg(entry: dict, split: str = "test") -> dict:
   if not rs:
     return {}
   views = list(rs[0]["views"])
+  const = [r.get("constant") for r in rs if r.get("constant")]
   return {"views": {v: mean_std([r["views"].get(v) for r in rs]) for v in views},
           "average": mean_std([r["average"] for r in rs]), "p90": mean_std([r["p90"] for r in rs]),
+          "r2": mean_std([r.get("r2") for r in rs]),
+          "coverage_1sigma": mean_std([r.get("coverage_1sigma") for r in rs]),
+          "coverage_2sigma": mean_std([r.get("coverage_2sigma") for r in rs]),
+          "constant": {"average": mean_std([c["average"] for c in const]), "r2": mean_std([c["r2"] for c in const])}
+          if const else None,
           "subsets": {s: mean_std([r["subsets"].get(s) for r in rs]) for s in rs[0]["subsets"]},
           "headline": rs[0]["headline"], "seeds": len(rs)}
 
@@ -293,12 +326,14 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
   pooled = write_cdf(os.path.join(out, "cdf.png"), rows, main) if main else {}
   if main:
     write_table1_plot(os.path.join(out, "table1.png"), aggs, main, views)
+  claim_rows = claims(rows, aggs, comparisons, motivation)
   overhead = _overhead(rows, main)
   pretraining = _pretraining(aggs)
   training_length = _training_length(rows)
   sections = (
       _header_section(size, len(runs), commit, invocations, done_runs, missing),
       _headline_section(comparisons, motivation),
+      _claims_section(claim_rows),
       _table1_section(aggs, main, views),
       _cdf_section(aggs, main, pooled),
       _overhead_section(rows, main, overhead),
@@ -314,7 +349,7 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
     fh.write("\n".join(line for section in sections for line in section))
   doc = {"size": size, "commit": commit, "invocation": last, "views": views,
          "aggregates": {k: {kk: vv for kk, vv in v.items()} for k, v in aggs.items() if v},
-         "comparisons": comparisons, "pooled_p90_cm": pooled, "overhead": overhead, "pretraining": pretraining,
+         "comparisons": comparisons, "claims": claim_rows, "pooled_p90_cm": pooled, "overhead": overhead, "pretraining": pretraining,
          "training_length": training_length,
          "motivation": {k: v for k, v in (motivation or {}).items() if k not in ("text", "table")},
          "runs": [{k: v for k, v in r.items() if k not in ("errors", "config", "summary")} for r in done_runs],
@@ -369,6 +404,60 @@ def _header_section(size: str, planned: int, commit: dict, invocations: list, do
   return lines
 
 
+SAME_VIEW_RATIO_TARGET = 2.08   # GDTM: early fusion's unseen-view error over its same-view error (paper)
+ONE_VIEW_MIN_RATIO = 3.0         # the one-view model must degrade at least this much on new views
+EARLY_MIN_R2 = 0.5               # early fusion's unseen-view R^2: the benchmark is not at chance
+CONDCONV_MAX_OVER_SAME_VIEW = 1.3  # CondConv unseen / early same-view (the paper: 1.11)
+
+
+def claims(rows: dict, aggs: dict, comparisons: dict, motivation: Optional[dict]) -> list:
+  """The paper's claims and the benchmark's calibration checks on this benchmark: [{claim, value, holds}]
+  (holds None when a run it needs is missing). Computed from the runs; nothing here is tuned on test views."""
+  out = []
+
+  def add(claim, value, holds):
+    out.append({"claim": claim, "value": value, "holds": holds})
+
+  for (a, b), pct in PAPER["claims_pct"].items():
+    c = comparisons.get(f"{a}_vs_{b}") or {}
+    if c.get("available"):
+      add(f"{a} at least {pct}% better than {b}, beyond the seed spread", f"{c['improvement_pct']:+.1f}%",
+          bool(c["improvement_pct"] >= pct and c["beyond_spread"]))
+    else:
+      add(f"{a} at least {pct}% better than {b}, beyond the seed spread", "missing", None)
+  c = comparisons.get("cln_vs_late") or {}
+  add("cln better than late fusion, beyond the seed spread",
+      f"{c['improvement_pct']:+.1f}%" if c.get("available") else "missing",
+      bool(c["gap_cm"] > 0 and c["beyond_spread"]) if c.get("available") else None)
+  early = aggs.get("early") or {}
+  r2 = (early.get("r2") or {}).get("mean")
+  add(f"early fusion's unseen-view R² at least {EARLY_MIN_R2}", "missing" if r2 is None else f"{r2:.2f}",
+      None if r2 is None else bool(r2 >= EARLY_MIN_R2))
+  same = rows.get("early-sameview")
+  same_cm = _agg(same, "heldout")["average"]["mean"] if same and same["runs"] else None
+  new_cm = _agg(same, "test")["average"]["mean"] if same and same["runs"] else None
+  ratio = new_cm / same_cm if same_cm else None
+  add(f"early fusion unseen / same-view error about {SAME_VIEW_RATIO_TARGET} (the calibration; 1.5-2.7 accepted)",
+      "missing" if ratio is None else f"{ratio:.2f} ({new_cm:.1f} / {same_cm:.1f} cm)",
+      None if ratio is None else bool(1.5 <= ratio <= 2.7))
+  one = (motivation or {}).get("ratio")
+  add(f"the one-view early-fusion model degrades at least {ONE_VIEW_MIN_RATIO}x on new views",
+      "missing" if one is None else f"{one:.2f}x", None if one is None else bool(one >= ONE_VIEW_MIN_RATIO))
+  cc = (aggs.get("condconv") or {}).get("average", {}).get("mean")
+  over = cc / same_cm if cc is not None and same_cm else None
+  add(f"condconv's unseen-view error within {CONDCONV_MAX_OVER_SAME_VIEW}x early fusion's same-view error",
+      "missing" if over is None else f"{over:.2f}x", None if over is None else bool(over <= CONDCONV_MAX_OVER_SAME_VIEW))
+  return out
+
+
+def _claims_section(claim_rows: list) -> list:
+  lines = ["## The paper's claims on this benchmark", "",
+           "| claim | this benchmark | holds |", "|---|---|---|"]
+  for c in claim_rows:
+    lines.append(f"| {c['claim']} | {c['value']} | {'n/a' if c['holds'] is None else 'yes' if c['holds'] else '**no**'} |")
+  return lines + [""]
+
+
 def _headline_section(comparisons: dict, motivation: Optional[dict]) -> list:
   """The paper's claims, each against the seed spread."""
   lines = ["## Headline", ""]
@@ -391,15 +480,25 @@ def _table1_section(aggs: dict, main: Sequence[str], views: Sequence[str]) -> li
       "Late fusion is its Kalman-filtered estimate, the others the per-frame estimate. Our test views are "
       "synthetic and not the paper's views, so only the averages compare across the two tables.")
   add("")
-  add("| model | seeds | " + " | ".join(views) + " | average | paper average |")
-  add("|---|---|" + "---|" * (len(views) + 2))
+  add("| model | seeds | " + " | ".join(views) + " | average | R² | 1σ / 2σ coverage | paper average |")
+  add("|---|---|" + "---|" * (len(views) + 4))
   for name in main:
     a = aggs[name]
     paper = PAPER["table1"].get(name)
     paper_avg = (f"{paper[2]:.2f} ± {paper[3]:.2f}" if paper else
                  f"{PAPER['averages'][name]:.2f}" if name in PAPER["averages"] else "—")
     add(f"| {LABELS.get(name, name)} | {a['seeds']} | " + " | ".join(_fmt(a["views"].get(v)) for v in views) +
-        f" | **{_fmt(a['average'])}** | {paper_avg} |")
+        f" | **{_fmt(a['average'])}** | {_fmt(a['r2'])} | {_pct(a['coverage_1sigma']['mean'], 0)} / "
+        f"{_pct(a['coverage_2sigma']['mean'], 0)} | {paper_avg} |")
+  const = next((aggs[n]["constant"] for n in main if aggs[n].get("constant")), None)
+  if const:
+    add(f"| Constant (train mean) | | " + " | ".join("" for _ in views) +
+        f" | **{_fmt(const['average'])}** | {_fmt(const['r2'])} | | |")
+  add("")
+  add("R²: 1 - sum |truth - prediction|² / sum |truth - mean truth|² over all test frames (0: no better than "
+      "their mean position). Coverage: the fraction of test frames whose truth lies in the predicted 1σ / 2σ "
+      "ellipse (calibrated: 68% / 95%). Constant: every frame predicted at the mean position of the training "
+      "frames, the least-squares best constant fitted on train.")
   add("")
   add("The paper's Table I (its 5 real test viewpoints):")
   add("")
@@ -549,24 +648,34 @@ def _training_length_section(training_length: dict) -> list:
   return lines
 
 
+LEARNED_MIN_VAL_R2 = 0.3  # "Did every model learn": the best checkpoint's validation R^2 must exceed this.
+
+
 def _learning_section(rows: dict) -> list:
-  """Every run's training distance and prediction spread: did it leave the initial plateau?"""
+  """Every run's validation R^2 (did it learn to localize, not just to predict a plausible constant?) and its
+  validation curve (had it flattened?)."""
   lines = []
   add = lines.append
   add("## Did every model learn?")
   add("")
-  add("A model that has not left the initial plateau predicts about the same point for every frame: its "
-      "prediction spread on the test frames (RMS distance of its predictions from their mean) is far below the "
-      "ground truth's. Training distance: the last 5 logged training steps, under modality dropout.")
+  add(f"A run has learned when its selected checkpoint's R² on the validation views exceeds {LEARNED_MIN_VAL_R2}: "
+      "its predictions then follow the truth, which a model that predicts about the same point everywhere "
+      "cannot do, however small its error. The validation curve has flattened when the last 30% of the steps "
+      "improved the best validation error by less than 3%.")
   add("")
-  add("| run | training distance (cm) | test prediction spread (cm) | ground-truth spread (cm) | test view average (cm) |")
-  add("|---|---|---|---|---|")
+  add("| run | validations | val R² (selected) | learned | last 30% improved val by | test R² | test view average (cm) |")
+  add("|---|---|---|---|---|---|---|")
   for name, e in rows.items():
     for r in e["runs"]:
-      sp = r.get("spread") or {}
-      td = r.get("train_dist_end")
-      add(f"| {r['name']} | {'' if td is None else f'{td:.1f}'} | {sp.get('pred_cm', float('nan')):.1f} | "
-          f"{sp.get('gt_cm', float('nan')):.1f} | {r['splits']['test']['average']:.2f} |")
+      curve = r.get("val_curve") or []
+      best = min(curve, key=lambda c: c[1]) if curve else None
+      r2 = best[2] if best else None
+      learned = "n/a" if r2 is None else ("yes" if r2 > LEARNED_MIN_VAL_R2 else "**no**")
+      plateau = val_plateau(curve)
+      test_r2 = r["splits"]["test"].get("r2")
+      improved = "" if plateau is None else f"{plateau['improvement_pct']:.1f}%"
+      add(f"| {r['name']} | {len(curve)} | {'' if r2 is None else f'{r2:.2f}'} | {learned} | {improved} | "
+          f"{'' if test_r2 is None else f'{test_r2:.2f}'} | {r['splits']['test']['average']:.2f} |")
   add("")
   return lines
 
