@@ -464,12 +464,36 @@ def _validate_modalities(modalities) -> tuple:
   return mods
 
 
+def _require_dataset(f: h5py.File, path: str, names: list, node: int, dataset: str) -> None:
+  """Raises GdtmFormatError unless some timestamp group of a node file holds `node_N/<dataset>`.
+
+  A single timestamp may lack the dataset (a skipped radar frame: the stream holds its last value), but a
+  file whose groups never hold it has the wrong or a renamed dataset, which would otherwise mask the stream
+  in every frame without a word. Stops at the first group that holds it, so a valid file costs one lookup.
+  """
+  for name in names:
+    try:
+      if f"{name}/node_{node}/{dataset}" in f:
+        return
+    except H5_ERRORS as e:
+      raise _h5_error(path, f"/{name}/node_{node}", e) from None
+  try:
+    group = f.get(f"{names[0]}/node_{node}")
+    found = sorted(group.keys()) if isinstance(group, h5py.Group) else []
+  except H5_ERRORS:
+    found = "unreadable"
+  raise GdtmFormatError(f"{path}: none of its {len(names)} timestamp groups holds the dataset "
+                        f"'node_{node}/{dataset}' (/{names[0]}/node_{node} holds {found})")
+
+
 def scan_split(split_dir, node_ids: Sequence[int] = DEFAULT_NODE_IDS,
                modalities: Sequence[str] = MODALITIES) -> SplitInfo:
   """Opens every file of a split, validates the layout and key names, and returns the frame timestamps.
 
-  Cheap: only key listings and the first group of each file are read. Raises GdtmFormatError on a missing
-  directory/file, an unreadable HDF5 file, a non-13-digit key, a wrong group layout, or no frames at all.
+  Cheap: only key listings, the first group of each file and, in a node file, the groups up to the first
+  that holds the modality's dataset are read. Raises GdtmFormatError on a missing directory/file, an
+  unreadable HDF5 file, a non-13-digit key, a wrong group layout, a node file none of whose groups holds its
+  dataset (an empty file is a stream that recorded nothing: masked), or no frames at all.
   """
   split_dir = os.path.abspath(os.fspath(split_dir))
   node_ids = _validate_node_ids(node_ids)
@@ -503,6 +527,8 @@ def scan_split(split_dir, node_ids: Sequence[int] = DEFAULT_NODE_IDS,
           raise _h5_error(path, f"/{first}", e) from None
         if not ok:
           raise GdtmFormatError(f"{path} /{first}: expected a group holding '{want}', found {found}")
+        if key[0] != "mocap":
+          _require_dataset(f, path, names, key[1], MODALITY_SOURCES[key[0]][1])
   timestamps = stream_ts[("mocap", 0)]
   if timestamps.size == 0:
     raise GdtmFormatError(f"{files[('mocap', 0)]}: no frames (no /<timestamp>/mocap groups)")
