@@ -38,12 +38,16 @@ from flexloc_jax.data import gdtm
 from flexloc_jax.runtime.fileio import fsync_dir
 
 # Bump whenever the cached arrays would change for the same inputs and config.
-PIPELINE_VERSION = 2  # 2: non-finite radar/audio samples are masked (gdtm.Frame.nonfinite), not cached.
+PIPELINE_VERSION = 3  # 2: non-finite radar/audio samples are masked (gdtm.Frame.nonfinite), not cached.
+                      # 3: views within 1 cm, 1 deg.
 META_FILE = "meta.json"
 VIEWS_FILE = "views.json"
 CHUNK_FRAMES = 64                 # Frames preprocessed per write; bounds build memory.
-VIEW_ROT_TOL = 1e-4               # Two frames share a view when their node poses agree within these.
-VIEW_POS_TOL_CM = 0.01
+# Two frames share a view when every node's position agrees within VIEW_POS_TOL_CM and its rotation within
+# VIEW_ROT_TOL_DEG (the angle of R_a^T R_b). Motion capture jitters a static node by a fraction of a
+# millimetre and hundredths of a degree; GDTM moves its nodes by tens of centimetres between views.
+VIEW_POS_TOL_CM = 1.0
+VIEW_ROT_TOL_DEG = 1.0
 _TMP_RE = re.compile(r"^\..+\.tmp-(\d+)-[0-9a-f]+$")
 
 
@@ -173,16 +177,28 @@ def _name_views(view_poses: list, known: list, split_name: str) -> list:
   """Names each distinct view pose after the matching views.json entry (pose within tolerance), else `view<k>`."""
   names = []
   for k, (rot, pos) in enumerate(view_poses):
-    matches = [(name, split) for name, split, r, p in known
-               if np.abs(r - rot).max() <= VIEW_ROT_TOL and np.abs(p - pos).max() <= 100 * VIEW_POS_TOL_CM]
+    matches = [(name, split) for name, split, r, p in known if same_view(r, p, rot, pos)]
     # Prefer a view listed for this split when two listed views share a placement.
     matches.sort(key=lambda m: m[1] != split_name)
     names.append(matches[0][0] if matches else f"view{k}")
   return names
 
 
+def same_view(rot_a: np.ndarray, pos_a_cm: np.ndarray, rot_b: np.ndarray, pos_b_cm: np.ndarray) -> bool:
+  """Whether two node-pose sets, rot (N, 3, 3) and pos (N, 3) cm, are one placement: every node within
+  VIEW_POS_TOL_CM (Euclidean) and VIEW_ROT_TOL_DEG (the rotation angle of R_a^T R_b, from its trace)."""
+  if np.linalg.norm(pos_a_cm - pos_b_cm, axis=-1).max() > VIEW_POS_TOL_CM:
+    return False
+  trace = np.einsum("nij,nij->n", rot_a, rot_b)  # trace(R_a^T R_b) = 1 + 2 cos(angle)
+  return bool(trace.min() >= 1.0 + 2.0 * np.cos(np.deg2rad(VIEW_ROT_TOL_DEG)))
+
+
 class _ViewGrouper:
-  """Assigns view ids = index of the distinct node-pose set, in order of first appearance."""
+  """Assigns view ids = index of the distinct node-pose set, in order of first appearance.
+
+  A frame joins the first view whose first frame is `same_view` as it, so jitter around a static placement
+  does not split a view, and drift is measured from where the view started.
+  """
 
   def __init__(self):
     self.poses = []   # [(rot (N,3,3), pos_cm (N,3))]
@@ -193,7 +209,7 @@ class _ViewGrouper:
     order = ([self._last] if self._last >= 0 else []) + list(range(len(self.poses)))
     for v in order:
       r, p = self.poses[v]
-      if np.abs(r - rot).max() <= VIEW_ROT_TOL and np.abs(p - pos_cm).max() <= VIEW_POS_TOL_CM:
+      if same_view(r, p, rot, pos_cm):
         self._last = v
         return v
     self.poses.append((rot.copy(), pos_cm.copy()))
