@@ -67,6 +67,14 @@ def _data(size: str) -> ml_collections.ConfigDict:
   d.audio_len = 1056                 # Samples per 66 ms frame at 16 kHz (shorter chunks right-padded).
   d.radar_mean = 4353.0              # Radar scaling: (x - mean) / std, GDTM's own loader constants.
   d.radar_std = 705.0
+  # Forward fill (docs/DATA.md, "Poses and frames"): a stream's latest sample stands in for at most this many
+  # ms; past that the (node, modality) is masked and counted. 330 = 5 frames of GDTM's 66 ms grid: longer than
+  # the slowest stream's sample period (the radar's ~4 Hz, 250 ms) by a frame, so a stream stored at its own
+  # rate and a skipped sample are held, while a stream that stopped, or whose clock is off, is masked within
+  # a third of a second. inf holds without limit (the reference cacher).
+  d.max_fill_ms = 330.0
+  d.min_sensor_fraction = 0.9        # A split in which fewer frames than this have any sensor is refused (node
+                                     # clocks off from mocap, streams stopped); GDTM's nodes record throughout.
   # Training on part of the train split (the paper's motivation study: one view). Validation and test
   # splits are unaffected; the backbone pretraining stage sees only the trained frames.
   d.train_views = ()                 # Train views trained on: () all; else indices within the train split

@@ -19,7 +19,8 @@ Writing (the simulator's back end; files stay open, the split appears atomically
 Every malformed input raises `GdtmFormatError` (a `ValueError`) with a one-line message that names the file,
 key or timestamp and what was expected; HDF5 library errors (a truncated or damaged file) are turned into the
 same. Non-finite radar or audio samples (NaN/inf) are a sensor dropout, not an error: that (modality, node) is
-unavailable until its next finite sample (`Frame.nonfinite` names it), so it is masked, never fed as data.
+unavailable until its next finite sample (`Frame.nonfinite` names it), so it is masked, never fed as data. So
+is a stream held longer than `iter_frames(max_fill_ms=...)` since its latest sample (`Frame.stale`).
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ import math
 import os
 import shutil
 import uuid
-from typing import Iterator, Sequence
+from typing import Iterator, Optional, Sequence
 
 import cv2
 import h5py
@@ -403,6 +404,9 @@ class Frame:
   # (modality, node) whose latest sample holds NaN/inf: unavailable (absent from `sensors`) until the next
   # finite sample of that stream.
   nonfinite: tuple = ()
+  # (modality, node) whose latest sample is older than iter_frames' `max_fill_ms`: unavailable (absent from
+  # `sensors`) until that stream's next sample.
+  stale: tuple = ()
 
   @property
   def car_xz_cm(self) -> np.ndarray:
@@ -662,14 +666,18 @@ def _decode(modality: str, raw, where: str, audio_len: int, radar_hw: tuple) -> 
 
 
 def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: Sequence[str] = MODALITIES, *,
-                audio_len: int = AUDIO_LEN, radar_hw: tuple = RADAR_HW) -> Iterator[Frame]:
+                audio_len: int = AUDIO_LEN, radar_hw: tuple = RADAR_HW,
+                max_fill_ms: Optional[float] = None) -> Iterator[Frame]:
   """Yields one decoded `Frame` per mocap timestamp, in time order, streaming (one frame in memory).
 
   `split` is a split directory or the `SplitInfo` of `scan_split` (then its node_ids/modalities are used).
   Semantics of FL's cacher (docs/DATA.md, "Preprocessing"): all timestamps of all files are visited in sorted
-  order with one running buffer that node data overwrites (forward fill, never cleared); a frame is
-  emitted at each mocap timestamp after that timestamp's node data is applied. Deviation: leading frames
-  whose streams have not produced data yet are not dropped; those (modality, node) are unavailable.
+  order with one running buffer that node data overwrites (forward fill); a frame is emitted at each mocap
+  timestamp after that timestamp's node data is applied. Deviations: leading frames whose streams have not
+  produced data yet are not dropped, those (modality, node) are unavailable; and with `max_fill_ms` a sample
+  is held for at most that long: a (modality, node) whose latest sample is older than the frame by more is
+  unavailable (`Frame.stale` names it), so a stream that stopped, or whose clock is off from mocap's, is
+  masked rather than repeated (None: held without limit, as FL's cacher does).
   NaN car cells take the last fully finite car position; a non-finite first frame is an error.
   """
   info = split if isinstance(split, SplitInfo) else scan_split(split, node_ids, modalities)
@@ -731,9 +739,14 @@ def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: S
           decoded[k] = x
           bad.discard(k)
       dirty.clear()
+      sensors, stale = dict(decoded), ()
+      if max_fill_ms is not None:
+        stale = tuple(sorted(k for k in sensors if ts - raw[k][1] > max_fill_ms))
+        for k in stale:
+          del sensors[k]
       yield Frame(index=frame_index, timestamp=int(ts), car_cm=car_cm, car_filled=filled,
-                  node_rot=node_rot, node_pos_cm=node_pos_m * 100.0, sensors=dict(decoded),
-                  nonfinite=tuple(sorted(bad)))
+                  node_rot=node_rot, node_pos_cm=node_pos_m * 100.0, sensors=sensors,
+                  nonfinite=tuple(sorted(bad)), stale=stale)
       frame_index += 1
   finally:
     for f in files.values():

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import mmap
 import os
 import queue
@@ -28,7 +29,7 @@ import sys
 import threading
 import time
 import uuid
-from typing import Iterator, Sequence
+from typing import Iterator, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -39,7 +40,7 @@ from flexloc_jax.runtime.fileio import fsync_dir
 
 # Bump whenever the cached arrays would change for the same inputs and config.
 PIPELINE_VERSION = 3  # 2: non-finite radar/audio samples are masked (gdtm.Frame.nonfinite), not cached.
-                      # 3: views within 1 cm, 1 deg.
+                      # 3: views within 1 cm, 1 deg; streams held past data.max_fill_ms are masked.
 META_FILE = "meta.json"
 VIEWS_FILE = "views.json"
 CHUNK_FRAMES = 64                 # Frames preprocessed per write; bounds build memory.
@@ -98,8 +99,29 @@ def preprocess_config(data_config) -> dict:
       "audio_channels": int(_field(data_config, "audio_channels")),
       "modalities": list(modalities),
       "num_nodes": int(_field(data_config, "num_nodes")),
+      "max_fill_ms": _max_fill_ms(data_config),
       "version": PIPELINE_VERSION,
   }
+
+
+def _number(value) -> bool:
+  return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def _max_fill_ms(data_config) -> float:
+  """`data.max_fill_ms` as a float >= 0 (inf: hold without limit); a one-line ValueError otherwise."""
+  value = _field(data_config, "max_fill_ms")
+  if not (_number(value) and value >= 0):  # NaN fails `>= 0` too.
+    raise ValueError(f"config.data.max_fill_ms: expected milliseconds >= 0 (inf: no limit), got {value!r}")
+  return float(value)
+
+
+def _min_sensor_fraction(data_config) -> float:
+  """`data.min_sensor_fraction` as a float in [0, 1]; a one-line ValueError otherwise."""
+  value = _field(data_config, "min_sensor_fraction")
+  if not (_number(value) and 0 <= value <= 1):
+    raise ValueError(f"config.data.min_sensor_fraction: expected a fraction in [0, 1], got {value!r}")
+  return float(value)
 
 
 def _source_files(split_dir: str, pre: dict) -> list:
@@ -373,6 +395,62 @@ def _clean_stale_temp_dirs(cache_root: str) -> None:
       pass  # Someone else's live process.
 
 
+def _preprocess(frames, pre: dict, writers: dict, specs: dict, grouper, bar) -> dict:
+  """Preprocesses the reader's frames into `writers`, CHUNK_FRAMES at a time; returns the build's counts."""
+  node_ids = tuple(range(1, pre["num_nodes"] + 1))
+  modalities = tuple(pre["modalities"])
+  chunk = {name: np.zeros((CHUNK_FRAMES,) + shape[1:], dt) for name, (dt, shape) in specs.items()}
+  rot64 = np.zeros((CHUNK_FRAMES, len(node_ids), 3, 3))   # pose7 is computed per chunk from these.
+  pos64_cm = np.zeros((CHUNK_FRAMES, len(node_ids), 3))
+  # nonfinite / stale: "modality/node_N" -> frames masked because that stream's latest sample was NaN/inf,
+  # or older than data.max_fill_ms. with_sensor: frames with at least one (node, modality) available.
+  counts = {"car_filled": 0, "nonfinite": {}, "stale": {}, "with_sensor": 0}
+
+  def flush(rows: int) -> None:
+    p7 = pose_lib.pose7(rot64[:rows], pos64_cm[:rows] / 100.0)  # Position in metres (DESIGN.md).
+    chunk["pose7"][:rows] = np.asarray(p7, np.float32)
+    counts["with_sensor"] += int(chunk["modality_mask"][:rows].reshape(rows, -1).any(axis=1).sum())
+    for name, w in writers.items():
+      w.write(chunk[name][:rows])
+
+  row = done = 0
+  for fr in frames:
+    for j, n in enumerate(node_ids):
+      for k, m in enumerate(modalities):
+        x = fr.sensors.get((m, n))
+        chunk["modality_mask"][row, j, k] = x is not None
+        if x is None:
+          chunk[m][row, j] = 0  # Masked; never read as data.
+        elif m == "camera":
+          chunk[m][row, j] = stretch_resize(x, pre["camera_hw"])
+        elif m == "depth":
+          chunk[m][row, j] = stretch_resize(x, pre["depth_hw"])
+        elif m == "audio":
+          chunk[m][row, j] = x
+        else:
+          chunk[m][row, j] = normalize_radar(x, pre["radar_mean"], pre["radar_std"])
+    rot64[row], pos64_cm[row] = fr.node_rot, fr.node_pos_cm
+    chunk["node_rot"][row] = fr.node_rot
+    chunk["node_pos"][row] = fr.node_pos_cm
+    chunk["target"][row] = fr.car_xz_cm
+    chunk["view"][row] = grouper(fr.node_rot, fr.node_pos_cm)
+    chunk["frame"][row] = fr.index
+    chunk["timestamp"][row] = fr.timestamp
+    counts["car_filled"] += int(fr.car_filled)
+    for what, streams in (("nonfinite", fr.nonfinite), ("stale", fr.stale)):
+      for m, n in streams:
+        counts[what][f"{m}/node_{n}"] = counts[what].get(f"{m}/node_{n}", 0) + 1
+    row += 1
+    done += 1
+    if row == CHUNK_FRAMES:
+      flush(row)
+      row = 0
+    bar.update(done)
+  if row:
+    flush(row)
+  return counts
+
+
 def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress: bool) -> None:
   """Streams the reader into a temp dir of .npy files, then renames it to `final_dir`."""
   node_ids = tuple(range(1, pre["num_nodes"] + 1))
@@ -392,72 +470,34 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
     writers = {name: _NpyWriter(os.path.join(tmp_dir, name + ".npy"), dt, shape) for name, (dt, shape) in specs.items()}
     grouper = _ViewGrouper()
     bar = _Progress(os.path.basename(split_dir), num_frames, progress)
-    chunk = {name: np.zeros((CHUNK_FRAMES,) + shape[1:], dt) for name, (dt, shape) in specs.items()}
-    rot64 = np.zeros((CHUNK_FRAMES, num_nodes, 3, 3))   # pose7 is computed per chunk from these.
-    pos64_cm = np.zeros((CHUNK_FRAMES, num_nodes, 3))
-    filled_frames = 0
-    nonfinite = {}  # "modality/node_N" -> frames masked because that stream's latest sample was NaN/inf.
-    done = 0
-
-    def flush(rows: int) -> None:
-      p7 = pose_lib.pose7(rot64[:rows], pos64_cm[:rows] / 100.0)  # Position in metres (DESIGN.md).
-      chunk["pose7"][:rows] = np.asarray(p7, np.float32)
-      for name, w in writers.items():
-        w.write(chunk[name][:rows])
-
-    row = 0
+    max_fill = None if math.isinf(pre["max_fill_ms"]) else pre["max_fill_ms"]
     frames = _in_background(lambda: gdtm.iter_frames(info, audio_len=pre["audio_len"],
-                                                     radar_hw=tuple(pre["radar_hw"])))
-    for fr in frames:
-      for j, n in enumerate(node_ids):
-        for k, m in enumerate(modalities):
-          x = fr.sensors.get((m, n))
-          chunk["modality_mask"][row, j, k] = x is not None
-          if x is None:
-            chunk[m][row, j] = 0  # Masked; never read as data.
-          elif m == "camera":
-            chunk[m][row, j] = stretch_resize(x, pre["camera_hw"])
-          elif m == "depth":
-            chunk[m][row, j] = stretch_resize(x, pre["depth_hw"])
-          elif m == "audio":
-            chunk[m][row, j] = x
-          else:
-            chunk[m][row, j] = normalize_radar(x, pre["radar_mean"], pre["radar_std"])
-      rot64[row], pos64_cm[row] = fr.node_rot, fr.node_pos_cm
-      chunk["node_rot"][row] = fr.node_rot
-      chunk["node_pos"][row] = fr.node_pos_cm
-      chunk["target"][row] = fr.car_xz_cm
-      chunk["view"][row] = grouper(fr.node_rot, fr.node_pos_cm)
-      chunk["frame"][row] = fr.index
-      chunk["timestamp"][row] = fr.timestamp
-      filled_frames += fr.car_filled
-      for m, n in fr.nonfinite:
-        nonfinite[f"{m}/node_{n}"] = nonfinite.get(f"{m}/node_{n}", 0) + 1
-      row += 1
-      done += 1
-      if row == CHUNK_FRAMES:
-        flush(row)
-        row = 0
-      bar.update(done)
-    if row:
-      flush(row)
+                                                     radar_hw=tuple(pre["radar_hw"]), max_fill_ms=max_fill))
+    counts = _preprocess(frames, pre, writers, specs, grouper, bar)
     for w in writers.values():
       w.close()
-    if nonfinite:  # Masked, not fed as data; said once per build (the counts are in meta.json).
-      print(f"[cache] {os.path.basename(split_dir)}: masked frames whose latest sample has NaN/inf: " +
-            ", ".join(f"{k} {v}" for k, v in sorted(nonfinite.items())), file=sys.stderr, flush=True)
+    split_name = os.path.basename(split_dir)
+    if counts["nonfinite"]:  # Masked, not fed as data; said once per build (the counts are in meta.json).
+      print(f"[cache] {split_name}: masked frames whose latest sample has NaN/inf: " +
+            ", ".join(f"{k} {v}" for k, v in sorted(counts["nonfinite"].items())), file=sys.stderr, flush=True)
+    if counts["stale"]:
+      print(f"[cache] {split_name}: masked frames whose latest sample is older than data.max_fill_ms="
+            f"{pre['max_fill_ms']:g}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts["stale"].items())),
+            file=sys.stderr, flush=True)
     elapsed = time.monotonic() - bar.start
-    bar.update(done, final=True)
+    bar.update(num_frames, final=True)
     meta = {
         "version": PIPELINE_VERSION,
         "split_dir": split_dir,
         "key": key,
         "num_frames": num_frames,
         "num_views": len(grouper.poses),
-        "view_names": _name_views(grouper.poses, known_views, os.path.basename(split_dir)),
+        "view_names": _name_views(grouper.poses, known_views, split_name),
         "modalities": list(modalities),
-        "car_filled_frames": int(filled_frames),
-        "nonfinite_masked_frames": nonfinite,
+        "car_filled_frames": counts["car_filled"],
+        "nonfinite_masked_frames": counts["nonfinite"],
+        "stale_masked_frames": counts["stale"],
+        "frames_with_sensor": counts["with_sensor"],
         "build_seconds": elapsed,
         "build_frames_per_s": num_frames / max(elapsed, 1e-9),
         "arrays": {name: {"dtype": np.dtype(dt).str, "shape": list(shape)} for name, (dt, shape) in specs.items()},
@@ -587,11 +627,13 @@ def open_split(split_dir, data_config, cache_root=None, *, progress: bool = True
 
   The cache directory is `<cache_root>/<split_name>-<hash16>`, the hash covering the source files'
   paths/sizes/mtimes and `preprocess_config(data_config)`. cache_root None -> `data_config.cache_dir`
-  when non-empty, else `<split_dir>/../.cache`.
+  when non-empty, else `<split_dir>/../.cache`. A split in which fewer than `data.min_sensor_fraction` of
+  the frames have any sensor is refused (ValueError).
   """
   split_dir = os.path.realpath(os.fspath(split_dir))
   if not os.path.isdir(split_dir):
     raise gdtm.GdtmFormatError(f"{split_dir}: split directory does not exist")
+  min_fraction = _min_sensor_fraction(data_config)
   root = os.path.abspath(cache_root) if cache_root else default_cache_root(split_dir, data_config)
   key = cache_key(split_dir, data_config)
   final_dir = os.path.join(root, f"{os.path.basename(split_dir)}-{_hash16(key)}")
@@ -599,7 +641,26 @@ def open_split(split_dir, data_config, cache_root=None, *, progress: bool = True
     if os.path.exists(final_dir):
       raise ValueError(f"{final_dir}: cache directory without {META_FILE} (not made by this pipeline); delete it")
     _build_cache(split_dir, key["config"], key, final_dir, progress)
-  return CachedSplit(final_dir)
+  split = CachedSplit(final_dir)
+  _check_sensor_fraction(split, min_fraction)
+  return split
+
+
+def _check_sensor_fraction(split: CachedSplit, min_fraction: float) -> None:
+  """Refuses a split in which fewer than `min_fraction` of the frames have any (node, modality) available:
+  node clocks off from mocap's, or streams that stopped, would otherwise train on nothing with exit 0."""
+  meta = split.meta
+  frames, with_sensor = int(meta["num_frames"]), int(meta["frames_with_sensor"])
+  fraction = with_sensor / max(frames, 1)
+  if fraction >= min_fraction:
+    return
+  stale = sum(meta.get("stale_masked_frames", {}).values())
+  split.close()
+  raise ValueError(
+      f"{meta['split_dir']}: {with_sensor} of {frames} frames ({fraction:.1%}) have any sensor, fewer than "
+      f"data.min_sensor_fraction={min_fraction:g} ({stale} (node, modality) frames masked as held longer than "
+      f"data.max_fill_ms={meta['key']['config']['max_fill_ms']:g}); are the node clocks off from the mocap "
+      "clock, or did streams stop? Lower data.min_sensor_fraction to use the split anyway")
 
 
 # ---------------------------------------------------------------------------------------------- batches

@@ -40,6 +40,101 @@ def _cache_line(err: str) -> list:
   return [line for line in err.splitlines() if "rebuilding" in line]
 
 
+# ---------------------------------------------------------------------------------------------- 2. fill limit
+
+
+def _drop_from(split_dir: str, node: int, stem: str, from_ts: int) -> None:
+  """Deletes every timestamp group at or after `from_ts` of one node file: the stream stops there."""
+  with h5py.File(os.path.join(split_dir, f"node_{node}", f"{stem}.hdf5"), "a") as f:
+    for key in list(f.keys()):
+      if int(key) >= from_ts:
+        del f[key]
+
+
+def _expected_mask(split_dir: str, frame_ts: np.ndarray, max_fill_ms: float) -> np.ndarray:
+  """(F, 3, 4) availability from the files' own key listings: a stream is available at a frame when its latest
+  timestamp at or before the frame holds the dataset and is at most max_fill_ms old."""
+  mask = np.zeros((len(frame_ts), 3, 4), bool)
+  for j, n in enumerate((1, 2, 3)):
+    for stem in STEMS:
+      m = ("camera", "depth", "audio", "radar").index(MODALITY[stem])
+      with h5py.File(os.path.join(split_dir, f"node_{n}", f"{stem}.hdf5"), "r") as f:
+        name = gdtm.MODALITY_SOURCES[MODALITY[stem]][1]
+        keys = np.array(sorted(int(k) for k in f.keys() if f"node_{n}/{name}" in f[k]), np.int64)
+      pos = np.searchsorted(keys, frame_ts, side="right") - 1
+      latest = np.where(pos >= 0, keys[np.maximum(pos, 0)] if len(keys) else 0, -1)
+      mask[:, j, m] = (pos >= 0) & (frame_ts - latest <= max_fill_ms)
+  return mask
+
+
+def test_streams_held_at_most_max_fill_ms(tmp_path, data_config, capsys):
+  split_dir, expected = _split(tmp_path, num_frames=20, radar_every=1, late_radar_frame=0, nan_frames={})
+  ts = np.array([f["ts"] for f in expected["frames"]], np.int64)
+  _drop_from(split_dir, 2, "mmwave", int(ts[8]))      # radar of node 2 stops after frame 7 (+33 ms sample)
+  _drop_from(split_dir, 1, "zed", int(ts[12]))        # camera of node 1 stops after frame 11
+  data_config.max_fill_ms = 150.0
+  split = pipeline.open_split(split_dir, data_config, progress=False)
+  want = _expected_mask(split_dir, ts, 150.0)
+  assert not want[:, 1, 3].all() and not want[:, 0, 0].all() and want[:, 2].all()  # the scenario bites
+  batch = split.get(np.arange(20))
+  np.testing.assert_array_equal(batch["modality_mask"], want)
+  assert not batch["radar"][~want[:, :, 3]].any() and not batch["camera"][~want[:, :, 0]].any()  # zero, not data
+  stale = split.meta["stale_masked_frames"]
+  assert stale == {"radar/node_2": int((~want[:, 1, 3]).sum()), "camera/node_1": int((~want[:, 0, 0]).sum())}
+  err = capsys.readouterr().err
+  assert "older than data.max_fill_ms=150" in err and f"radar/node_2 {stale['radar/node_2']}" in err
+  data_config.max_fill_ms = float("inf")  # The reference cacher: held without limit (a new cache key).
+  unlimited = pipeline.open_split(split_dir, data_config, progress=False)
+  assert unlimited.cache_dir != split.cache_dir and unlimited.get(np.arange(20))["modality_mask"].all()
+
+
+@pytest.mark.parametrize("value", [-1.0, float("nan"), "100", True])
+def test_bad_max_fill_ms_is_one_line(tmp_path, data_config, value):
+  split_dir, _ = _split(tmp_path, num_frames=3)
+  config = {**data_config.to_dict(), "max_fill_ms": value}  # a dict: past ml_collections' type check
+  with pytest.raises(ValueError, match=r"config\.data\.max_fill_ms: expected milliseconds >= 0") as e:
+    pipeline.open_split(split_dir, config, progress=False)
+  assert "\n" not in str(e.value)
+
+
+def _shift_node_clocks(split_dir: str, delta_ms: int) -> None:
+  """Renames every node file's timestamp groups by delta_ms: the node clocks off from mocap's."""
+  for n in (1, 2, 3):
+    for stem in STEMS:
+      with h5py.File(os.path.join(split_dir, f"node_{n}", f"{stem}.hdf5"), "a") as f:
+        keys = sorted(f.keys(), reverse=delta_ms > 0)
+        for key in keys:
+          f.move(key, str(int(key) + delta_ms))
+
+
+@pytest.mark.parametrize("delta_ms", [-3_600_000, 3_600_000], ids=["behind", "ahead"])
+def test_split_without_sensors_is_refused(tmp_path, data_config, delta_ms):
+  split_dir, _ = _split(tmp_path)
+  _shift_node_clocks(split_dir, delta_ms)
+  with pytest.raises(ValueError) as e:
+    pipeline.open_split(split_dir, data_config, progress=False)
+  msg = str(e.value)
+  assert "\n" not in msg and os.path.realpath(split_dir) in msg
+  assert "0 of 12 frames (0.0%) have any sensor" in msg and "data.min_sensor_fraction=0.9" in msg, msg
+  data_config.min_sensor_fraction = 0.0  # the key the message names lets it through
+  assert not pipeline.open_split(split_dir, data_config, progress=False).get(np.arange(12))["modality_mask"].any()
+
+
+def test_streams_stopping_halfway_are_refused_with_the_numbers(tmp_path, data_config):
+  split_dir, expected = _split(tmp_path, num_frames=40, nan_frames={})
+  ts = np.array([f["ts"] for f in expected["frames"]], np.int64)
+  for n in (1, 2, 3):
+    for stem in STEMS:
+      _drop_from(split_dir, n, stem, int(ts[20]))
+  with_sensor = int(_expected_mask(split_dir, ts, data_config.max_fill_ms).reshape(40, -1).any(axis=1).sum())
+  assert 20 < with_sensor < 36  # held for max_fill_ms, then masked: below 0.9 of 40 frames
+  with pytest.raises(ValueError, match=rf"{with_sensor} of 40 frames \({with_sensor / 40:.1%}\) have any sensor"):
+    pipeline.open_split(split_dir, data_config, progress=False)
+  data_config.min_sensor_fraction = with_sensor / 40
+  split = pipeline.open_split(split_dir, data_config, progress=False)
+  assert split.meta["frames_with_sensor"] == with_sensor
+
+
 # ---------------------------------------------------------------------------------------------- 3. datasets
 
 

@@ -56,7 +56,8 @@ NODE_FILES = [f"node_{n}/{stem}.hdf5" for n in NODES for stem in STEMS]
 FILES = ["mocap.hdf5"] + NODE_FILES
 DATA_CONFIG = {"camera_hw": (8, 12), "depth_hw": (8, 8), "radar_hw": (256, 16), "radar_mean": 4353.0,
                "radar_std": 705.0, "audio_len": 1056, "audio_channels": 4, "modalities": MODALITIES,
-               "num_nodes": 3, "cache_dir": ""}
+               "num_nodes": 3, "cache_dir": "", "max_fill_ms": 330.0,
+               "min_sensor_fraction": 0.0}  # The reader is fuzzed here, not the sensor-fraction policy.
 CASE_LIMIT_S = 20.0  # One case (copy + damage + read + cache build) takes ~0.1 s.
 HANG_S = 600.0
 
