@@ -10,14 +10,22 @@
 
 Preprocessing runs once per (source files, preprocessing config): the cache lives in
 `<cache_root>/<split_name>-<hash16>/` (one .npy per batch key, read with np.load(mmap_mode='r')), so
-opening an unchanged split is instant and memory does not grow with the dataset. A build writes into a
-temporary sibling directory and renames it into place, so a cache directory is complete or absent.
+memory does not grow with the dataset. A build writes into a temporary sibling directory and renames it
+into place, so a cache directory is complete or absent.
+
+Integrity (`verify_cache`, on every open of an existing cache): meta.json records a CRC-32 of every array
+file's bytes (computed while it is written), of each source file's bytes, and of itself. Opening re-reads
+and checks every array (a streamed read: the cost is one pass over the cache) and re-hashes a source only
+where its status-change time (ctime) differs from the build's: any write to a file changes its ctime, which,
+unlike the mtime, cannot be set back. A mismatch is said in one line naming the file, and the cache is rebuilt.
 
 Letters: F frames in the split, B batch, N nodes, M modalities, V views.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
+import io
 import json
 import math
 import mmap
@@ -29,6 +37,7 @@ import sys
 import threading
 import time
 import uuid
+import zlib
 from typing import Iterator, Optional, Sequence
 
 import cv2
@@ -40,10 +49,12 @@ from flexloc_jax.runtime.fileio import fsync_dir
 
 # Bump whenever the cached arrays would change for the same inputs and config.
 PIPELINE_VERSION = 3  # 2: non-finite radar/audio samples are masked (gdtm.Frame.nonfinite), not cached.
-                      # 3: views within 1 cm, 1 deg; streams held past data.max_fill_ms are masked.
+                      # 3: views within 1 cm, 1 deg; streams held past data.max_fill_ms are masked;
+                      #    checksums in meta.json.
 META_FILE = "meta.json"
 VIEWS_FILE = "views.json"
 CHUNK_FRAMES = 64                 # Frames preprocessed per write; bounds build memory.
+HASH_CHUNK = 8 << 20              # Bytes per read when hashing a file (one reused buffer).
 # Two frames share a view when every node's position agrees within VIEW_POS_TOL_CM and its rotation within
 # VIEW_ROT_TOL_DEG (the angle of R_a^T R_b). Motion capture jitters a static node by a fraction of a
 # millimetre and hundredths of a degree; GDTM moves its nodes by tens of centimetres between views.
@@ -138,7 +149,10 @@ def _source_files(split_dir: str, pre: dict) -> list:
 
 
 def cache_key(split_dir, data_config) -> dict:
-  """The dict hashed into the cache name: every source's (path, size, mtime_ns) and the preprocessing config."""
+  """The dict hashed into the cache name: every source's (path, size, mtime_ns) and the preprocessing config.
+
+  A change of content that keeps the size and mtime is caught by `verify_cache` (ctime, then CRC-32).
+  """
   split_dir = os.path.realpath(os.fspath(split_dir))
   pre = preprocess_config(data_config)
   sources = []
@@ -299,19 +313,29 @@ def _in_background(make_iterator, maxsize: int = 8):
 
 
 class _NpyWriter:
-  """Writes a .npy of known shape sequentially, chunk by chunk (no memmap, so build RSS stays flat)."""
+  """Writes a .npy of known shape sequentially, chunk by chunk (no memmap, so build RSS stays flat).
+
+  `crc32` and `nbytes` are those of every byte written (header included), for meta.json."""
 
   def __init__(self, path: str, dtype, shape: tuple):
     self.path, self.dtype, self.shape = path, np.dtype(dtype), tuple(shape)
     self._fh = open(path, "wb")
+    header = io.BytesIO()
     np.lib.format.write_array_header_1_0(
-        self._fh, {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False, "shape": self.shape})
+        header, {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False, "shape": self.shape})
+    self.crc32, self.nbytes = 0, 0
+    self._write(header.getvalue())
     self.rows = 0
+
+  def _write(self, data) -> None:
+    self._fh.write(data)
+    self.crc32 = zlib.crc32(data, self.crc32)
+    self.nbytes += memoryview(data).nbytes
 
   def write(self, rows: np.ndarray) -> None:
     rows = np.ascontiguousarray(rows, dtype=self.dtype)
     assert rows.shape[1:] == self.shape[1:], (self.path, rows.shape, self.shape)
-    self._fh.write(rows.data)
+    self._write(rows.data)
     self.rows += rows.shape[0]
 
   def close(self) -> None:
@@ -466,6 +490,7 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
   writers = {}
   frames = None
   try:
+    sources = _source_records([s["path"] for s in key["sources"]])  # Hashed before the pass reads them.
     specs = _array_specs(pre, num_frames)
     writers = {name: _NpyWriter(os.path.join(tmp_dir, name + ".npy"), dt, shape) for name, (dt, shape) in specs.items()}
     grouper = _ViewGrouper()
@@ -486,10 +511,11 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
             file=sys.stderr, flush=True)
     elapsed = time.monotonic() - bar.start
     bar.update(num_frames, final=True)
-    meta = {
+    _write_meta(tmp_dir, {
         "version": PIPELINE_VERSION,
         "split_dir": split_dir,
         "key": key,
+        "sources": sources,
         "num_frames": num_frames,
         "num_views": len(grouper.poses),
         "view_names": _name_views(grouper.poses, known_views, split_name),
@@ -500,12 +526,9 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
         "frames_with_sensor": counts["with_sensor"],
         "build_seconds": elapsed,
         "build_frames_per_s": num_frames / max(elapsed, 1e-9),
-        "arrays": {name: {"dtype": np.dtype(dt).str, "shape": list(shape)} for name, (dt, shape) in specs.items()},
-    }
-    with open(os.path.join(tmp_dir, META_FILE), "w") as fh:
-      json.dump(meta, fh, indent=1)
-      fh.flush()
-      os.fsync(fh.fileno())
+        "arrays": {name: {"dtype": np.dtype(dt).str, "shape": list(shape), "bytes": writers[name].nbytes,
+                          "crc32": writers[name].crc32} for name, (dt, shape) in specs.items()},
+    })
     fsync_dir(tmp_dir)
     try:
       os.rename(tmp_dir, final_dir)
@@ -521,6 +544,143 @@ def _build_cache(split_dir: str, pre: dict, key: dict, final_dir: str, progress:
       w.discard()
     shutil.rmtree(tmp_dir, ignore_errors=True)
     raise
+
+
+# ---------------------------------------------------------------------------------------------- integrity
+
+
+def file_crc32(path: str) -> tuple[int, int]:
+  """(CRC-32, size in bytes) of a file's bytes, read sequentially in HASH_CHUNK pieces into one buffer
+  (not through a mapping, so memory stays flat; zlib releases the GIL, so files hash in parallel)."""
+  buf = bytearray(HASH_CHUNK)
+  view = memoryview(buf)
+  crc = size = 0
+  with open(path, "rb", buffering=0) as fh:
+    if hasattr(os, "posix_fadvise"):
+      os.posix_fadvise(fh.fileno(), 0, 0, os.POSIX_FADV_SEQUENTIAL)
+    while True:
+      got = fh.readinto(view)
+      if not got:
+        return crc, size
+      crc = zlib.crc32(view[:got], crc)
+      size += got
+
+
+def _source_records(paths: list) -> list:
+  """[{path, size, mtime_ns, ctime_ns, crc32}] of the source files, as meta.json records them."""
+  out = []
+  for p in paths:
+    st = os.stat(p)
+    crc, _ = file_crc32(p)
+    out.append({"path": p, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns, "crc32": crc})
+  return out
+
+
+def _meta_checksum(meta: dict) -> int:
+  """CRC-32 of meta.json's content without its own `checksum` field (canonical JSON: sorted keys)."""
+  body = {k: v for k, v in meta.items() if k != "checksum"}
+  return zlib.crc32(json.dumps(body, sort_keys=True).encode())
+
+
+def _write_meta(cache_dir: str, meta: dict) -> None:
+  """Writes meta.json with its checksum, atomically (a temp file renamed over it), fsynced."""
+  meta = {**meta, "checksum": _meta_checksum(meta)}
+  tmp = os.path.join(cache_dir, f".{META_FILE}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+  try:
+    with open(tmp, "w") as fh:
+      json.dump(meta, fh, indent=1)
+      fh.flush()
+      os.fsync(fh.fileno())
+    os.replace(tmp, os.path.join(cache_dir, META_FILE))
+  except BaseException:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+    raise
+
+
+def _changed_sources(meta: dict) -> tuple[Optional[str], Optional[list]]:
+  """(message naming a source whose bytes differ from the build's, or None; the source records with new
+  times where only those changed, else None).
+
+  A source is re-hashed only where its (size, mtime, ctime) differ from those recorded: a write changes the
+  ctime, and utime cannot set it back, so an unchanged ctime means unchanged bytes.
+  """
+  records, moved = [], False
+  for rec in meta["sources"]:
+    try:
+      st = os.stat(rec["path"])
+    except OSError as e:
+      return f"{rec['path']}: source file unreadable ({e.strerror})", None
+    now = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns}
+    if any(rec[k] != v for k, v in now.items()):
+      if file_crc32(rec["path"])[0] != rec["crc32"]:
+        return (f"{rec['path']}: source file content changed since the cache was built (its size and mtime "
+                "did not)"), None
+      moved = True  # A metadata-only change (chmod, touch back): the bytes are those the cache was built from.
+    records.append({**rec, **now})
+  return None, records if moved else None
+
+
+def verify_cache(cache_dir: str, threads: Optional[int] = None) -> Optional[str]:
+  """None when the cache is intact, else one line naming the first bad file and what is wrong.
+
+  Checks meta.json's own checksum, then the sources (`_changed_sources`), then every array file's size and
+  CRC-32 against meta.json (read in parallel, `threads` at a time: default one per CPU, at most 4). Where a
+  source only had its ctime moved on, meta.json is rewritten with the new times (if the cache is writable)
+  so that the next open skips the re-hash.
+  """
+  meta_path = os.path.join(cache_dir, META_FILE)
+  try:
+    with open(meta_path) as fh:
+      meta = json.load(fh)
+    if not isinstance(meta, dict) or meta.get("checksum") != _meta_checksum(meta):
+      return f"{meta_path}: checksum mismatch (the file was changed or damaged)"
+    arrays, _ = meta["arrays"], meta["sources"]
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    return f"{meta_path}: unreadable or incomplete ({type(e).__name__}: {e})"
+  problem, moved = _changed_sources(meta)
+  if problem:
+    return problem
+
+  def check(item) -> Optional[str]:
+    name, spec = item
+    path = os.path.join(cache_dir, name + ".npy")
+    try:
+      if os.path.getsize(path) != spec["bytes"]:
+        return f"{path}: {os.path.getsize(path)} bytes, meta.json recorded {spec['bytes']} (truncated or replaced)"
+      crc, _ = file_crc32(path)
+    except OSError as e:
+      return f"{path}: unreadable ({e.strerror or e})"
+    if crc != spec["crc32"]:
+      return f"{path}: checksum mismatch (CRC-32 {crc:08x}, meta.json recorded {spec['crc32']:08x})"
+    return None
+
+  items = sorted(arrays.items(), key=lambda kv: -kv[1]["bytes"])  # Largest first: the pool ends together.
+  workers = threads or min(4, os.cpu_count() or 1)
+  with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+    for problem in pool.map(check, items):
+      if problem:
+        return problem
+  if moved:
+    try:
+      _write_meta(cache_dir, {**meta, "sources": moved})
+    except OSError:
+      pass  # A read-only cache: the sources are re-hashed at each open instead.
+  return None
+
+
+def _discard_cache(final_dir: str, problem: str) -> None:
+  """Moves a damaged cache directory aside (a name `_clean_stale_temp_dirs` recognises) and removes it."""
+  cache_root, name = os.path.split(final_dir)
+  aside = os.path.join(cache_root, f".{name}-bad.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+  try:
+    os.rename(final_dir, aside)
+  except FileNotFoundError:
+    return  # Another process moved it first (and is rebuilding it).
+  except OSError as e:
+    raise OSError(f"{problem}; the cache {final_dir} cannot be replaced ({e.strerror}): delete it, or set "
+                  "data.cache_dir to a writable directory") from None
+  shutil.rmtree(aside, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------------------------- reading
@@ -623,12 +783,13 @@ class CachedSplit:
 
 
 def open_split(split_dir, data_config, cache_root=None, *, progress: bool = True) -> CachedSplit:
-  """Opens the preprocessed cache of a GDTM split, building it first when it is missing or stale.
+  """Opens the preprocessed cache of a GDTM split, building it first when it is missing, stale or damaged.
 
   The cache directory is `<cache_root>/<split_name>-<hash16>`, the hash covering the source files'
   paths/sizes/mtimes and `preprocess_config(data_config)`. cache_root None -> `data_config.cache_dir`
-  when non-empty, else `<split_dir>/../.cache`. A split in which fewer than `data.min_sensor_fraction` of
-  the frames have any sensor is refused (ValueError).
+  when non-empty, else `<split_dir>/../.cache`. An existing cache is checked by `verify_cache` first; a
+  damaged one, or one whose sources changed in place, is said in one line on stderr and rebuilt. A split in
+  which fewer than `data.min_sensor_fraction` of the frames have any sensor is refused (ValueError).
   """
   split_dir = os.path.realpath(os.fspath(split_dir))
   if not os.path.isdir(split_dir):
@@ -637,6 +798,11 @@ def open_split(split_dir, data_config, cache_root=None, *, progress: bool = True
   root = os.path.abspath(cache_root) if cache_root else default_cache_root(split_dir, data_config)
   key = cache_key(split_dir, data_config)
   final_dir = os.path.join(root, f"{os.path.basename(split_dir)}-{_hash16(key)}")
+  if os.path.isfile(os.path.join(final_dir, META_FILE)):
+    problem = verify_cache(final_dir)
+    if problem:
+      print(f"[cache] {problem}; rebuilding {final_dir}", file=sys.stderr, flush=True)
+      _discard_cache(final_dir, problem)
   if not os.path.isfile(os.path.join(final_dir, META_FILE)):
     if os.path.exists(final_dir):
       raise ValueError(f"{final_dir}: cache directory without {META_FILE} (not made by this pipeline); delete it")

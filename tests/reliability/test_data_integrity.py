@@ -40,6 +40,131 @@ def _cache_line(err: str) -> list:
   return [line for line in err.splitlines() if "rebuilding" in line]
 
 
+# ---------------------------------------------------------------------------------------------- 1. cache checks
+
+
+def test_flipped_mantissa_bytes_in_cache_are_detected_and_rebuilt(tmp_path, data_config, capsys):
+  split_dir, expected = _split(tmp_path)
+  split = pipeline.open_split(split_dir, data_config, progress=False)
+  cache_dir, path = split.cache_dir, _cache_file(split, "target")
+  offset = split.arrays["target"].offset
+  split.close()
+  del split
+  with open(path, "r+b") as fh:  # The low mantissa byte of three float32 targets (little-endian: byte 0).
+    for k in (0, 5, 17):
+      fh.seek(offset + 4 * k)
+      b = fh.read(1)
+      fh.seek(offset + 4 * k)
+      fh.write(bytes([b[0] ^ 0x5A]))
+  capsys.readouterr()
+  again = pipeline.open_split(split_dir, data_config, progress=False)
+  lines = _cache_line(capsys.readouterr().err)
+  assert len(lines) == 1 and path in lines[0] and "checksum mismatch" in lines[0], lines
+  assert again.cache_dir == cache_dir
+  want = np.stack([f["car_cm"][[0, 2]] for f in expected["frames"]]).astype(np.float32)  # the writer's truth
+  np.testing.assert_array_equal(again.get(np.arange(12))["target"], want)
+  assert not [n for n in os.listdir(os.path.dirname(cache_dir)) if n.startswith(".")]  # nothing left aside
+  capsys.readouterr()
+  pipeline.open_split(split_dir, data_config, progress=False)  # intact now: no line
+  assert _cache_line(capsys.readouterr().err) == []
+
+
+@pytest.mark.parametrize("damage", ["truncate", "meta", "missing"])
+def test_truncated_missing_array_or_edited_meta_is_rebuilt(tmp_path, data_config, capsys, monkeypatch, damage):
+  split_dir, _ = _split(tmp_path)
+  split = pipeline.open_split(split_dir, data_config, progress=False)
+  cache_dir = split.cache_dir
+  meta_path = os.path.join(cache_dir, pipeline.META_FILE)
+  if damage == "truncate":
+    named = _cache_file(split, "radar")
+    os.truncate(named, os.path.getsize(named) - 1000)
+  elif damage == "missing":
+    named = _cache_file(split, "view")
+    os.remove(named)
+  else:
+    named = meta_path
+    meta = json.load(open(meta_path))
+    meta["view_names"] = ["renamed"]
+    json.dump(meta, open(meta_path, "w"))
+  split.close()
+  builds = []
+  real = pipeline._build_cache
+  monkeypatch.setattr(pipeline, "_build_cache", lambda *a, **k: (builds.append(1), real(*a, **k)))
+  capsys.readouterr()
+  again = pipeline.open_split(split_dir, data_config, progress=False)
+  lines = _cache_line(capsys.readouterr().err)
+  assert len(lines) == 1 and named in lines[0], lines
+  assert builds == [1] and again.view_names == ["view0"] and len(again) == 12
+
+
+def _respeaker_in_place(split_dir: str, node: int, frame: int, wave: np.ndarray) -> None:
+  """Overwrites one contiguous mic_waveform dataset's bytes in the file itself: same size, mtime set back."""
+  path = os.path.join(split_dir, f"node_{node}", "respeaker.hdf5")
+  st = os.stat(path)
+  with h5py.File(path, "r") as f:
+    d = f[f"{T0_MS + STEP_MS * frame}/node_{node}/mic_waveform"]
+    offset = d.id.get_offset()
+    assert d.dtype == np.float32 and d.shape == wave.shape and offset is not None
+  with open(path, "r+b") as fh:
+    fh.seek(offset)
+    fh.write(wave.astype("<f4").tobytes())
+  os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+  after = os.stat(path)
+  assert (after.st_size, after.st_mtime_ns) == (st.st_size, st.st_mtime_ns)
+
+
+def test_source_changed_with_size_and_mtime_kept_is_rebuilt(tmp_path, data_config, capsys):
+  split_dir, _ = _split(tmp_path)
+  first = pipeline.open_split(split_dir, data_config, progress=False)
+  wave = np.random.default_rng(5).uniform(-1, 1, (1056, 6)).astype(np.float32)
+  _respeaker_in_place(split_dir, 2, 3, wave)
+  capsys.readouterr()
+  again = pipeline.open_split(split_dir, data_config, progress=False)
+  lines = _cache_line(capsys.readouterr().err)
+  source = os.path.join(os.path.realpath(split_dir), "node_2", "respeaker.hdf5")
+  assert len(lines) == 1 and source in lines[0] and "content changed" in lines[0], lines
+  assert again.cache_dir == first.cache_dir  # same name (size and mtime kept), new content
+  np.testing.assert_array_equal(again.get([3])["audio"][0, 1], wave[:, 1:5].T)  # raw mics: columns 1..4
+
+
+def test_metadata_only_change_keeps_the_cache_and_is_hashed_once(tmp_path, data_config, monkeypatch, capsys):
+  split_dir, _ = _split(tmp_path)
+  pipeline.open_split(split_dir, data_config, progress=False)
+  source = os.path.join(os.path.realpath(split_dir), "node_1", "mmwave.hdf5")
+  before = os.stat(source)
+  os.chmod(source, before.st_mode)  # the ctime moves on, the bytes do not
+  assert os.stat(source).st_ctime_ns != before.st_ctime_ns
+  hashed, builds = [], []
+  real_crc, real_build = pipeline.file_crc32, pipeline._build_cache
+  monkeypatch.setattr(pipeline, "file_crc32", lambda p: (hashed.append(p), real_crc(p))[1])
+  monkeypatch.setattr(pipeline, "_build_cache", lambda *a, **k: (builds.append(1), real_build(*a, **k)))
+  capsys.readouterr()
+  pipeline.open_split(split_dir, data_config, progress=False)
+  assert builds == [] and _cache_line(capsys.readouterr().err) == []
+  assert [p for p in hashed if not p.endswith(".npy")] == [source]  # only it is re-hashed
+  hashed.clear()
+  pipeline.open_split(split_dir, data_config, progress=False)
+  assert builds == [] and [p for p in hashed if not p.endswith(".npy")] == []  # sources not re-read
+
+
+def test_readonly_damaged_cache_is_one_line(tmp_path, data_config):
+  if os.geteuid() == 0:
+    pytest.skip("root ignores directory permissions")
+  split_dir, _ = _split(tmp_path)
+  cache_root = str(tmp_path / "ro-cache")
+  split = pipeline.open_split(split_dir, data_config, cache_root=cache_root, progress=False)
+  with open(_cache_file(split, "frame"), "r+b") as fh:
+    fh.seek(-1, os.SEEK_END)
+    fh.write(b"\x7f")
+  os.chmod(cache_root, 0o555)
+  try:
+    with pytest.raises(OSError, match="data.cache_dir") as e:
+      pipeline.open_split(split_dir, data_config, cache_root=cache_root, progress=False)
+  finally:
+    os.chmod(cache_root, 0o755)
+  assert "\n" not in str(e.value) and "frame.npy: checksum mismatch" in str(e.value)
+
+
 # ---------------------------------------------------------------------------------------------- 2. fill limit
 
 
