@@ -178,6 +178,8 @@ def _train(variant: str, size: str) -> ml_collections.ConfigDict:
   t.eval_batch_size = {"tiny": 8, "cpu": 64, "paper": 64}[size]  # Validation / test batch size.
   t.max_grad_norm = 1e9              # Stop when the global gradient norm (before clipping) exceeds this:
                                      # exploding gradients (tiny/cpu runs see ~1e4-1e5); 0 disables.
+  t.compute_dtype = "float32"        # Activations' dtype: float32 | bfloat16 (accelerators; params, optimizer
+                                     # state, norm statistics and the loss stay float32: docs/ARCHITECTURE.md).
   return t
 
 

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flexloc_jax import models
 from flexloc_jax.data import MODALITY_LABELS, pipeline
 from flexloc_jax.data.batch import FRAME_KEYS, POSE_KEYS, host_inputs
 from flexloc_jax.runtime import sharding
@@ -40,13 +41,14 @@ def modality_subsets(modalities: Sequence[str]) -> list:
 def make_eval_step(model):
   """`eval_step(variables, batch, keep (M,) bool) -> dict`: 'mean' (B, 2), 'cov' (B, 2, 2) of the per-frame
   global Gaussian in cm, 'has_input' (B,), and the filter's observations 'obs_mean' (B, K, 2), 'obs_cov'
-  (B, K, 2, 2), 'obs_mask' (B, K)."""
+  (B, K, 2, 2), 'obs_mask' (B, K). The model runs in its spec's compute dtype (`models.compute_variables`
+  casts the params); the outputs are float32."""
   spec = model.spec
 
   def eval_step(variables, batch, keep):
     mask = batch["modality_mask"] & keep[None, None, :]               # (B, N, M)
     inputs = {k: batch[k] for k in spec.modalities}
-    outputs = model.apply(variables, inputs, batch["pose7"], mask, train=False)
+    outputs = model.apply(models.compute_variables(variables, spec), inputs, batch["pose7"], mask, train=False)
     mean, cov = model.global_gaussian(outputs, batch, mask)
     obs_mean, obs_cov, obs_mask = model.observations(outputs, batch, mask)
     return {"mean": mean, "cov": cov, "has_input": jnp.any(mask, axis=(1, 2)), "obs_mean": obs_mean,

@@ -26,14 +26,15 @@ from flexloc_jax.nn.layers import Linear, layer_norm
 from flexloc_jax.nn.transformer import Attention
 
 
-def prepare_input(modality: str, x: jax.Array) -> jax.Array:
-  """Host batch arrays -> backbone inputs: images to float [0, 1] (uint8 / 255), depth to 3 channels."""
+def prepare_input(modality: str, x: jax.Array, dtype=jnp.float32) -> jax.Array:
+  """Host batch arrays -> backbone inputs in `dtype` (the compute dtype): images to float [0, 1] (uint8 / 255,
+  scaled in float32 before the cast), depth to 3 channels."""
   if modality in IMAGE_MODALITIES:
-    x = x.astype(jnp.float32) / 255.0 if x.dtype == jnp.uint8 else x.astype(jnp.float32)
+    x = (x.astype(jnp.float32) / 255.0 if x.dtype == jnp.uint8 else x.astype(jnp.float32)).astype(dtype)
     if modality == "depth":
       x = jnp.repeat(x[..., None], 3, axis=-1)  # reference: unsqueeze + repeat to 3 channels
     return x
-  return x.astype(jnp.float32)
+  return x.astype(dtype)
 
 
 def _tokens(hw, patch) -> int:
@@ -66,7 +67,7 @@ def encode_features(spec: ModelSpec, modality: str, x, avail, *, train: bool, **
   before any layer (their values, even NaN, cannot reach the output) and stay out of BatchNorm statistics.
   Call inside a compact method: the backbone is created in the calling module."""
   x = jnp.where(avail.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros((), x.dtype))
-  x = prepare_input(modality, x)
+  x = prepare_input(modality, x, spec.dtype)
   if modality in IMAGE_MODALITIES:
     kw["sample_weight"] = avail
   return make_backbone(spec, modality)(x, train=train, **kw)

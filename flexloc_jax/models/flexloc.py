@@ -10,7 +10,8 @@ Inputs (B samples, N nodes, M modalities in `data.modalities` order; see flexloc
                  radar (B, N, 256, 16)
   pose7          (B, N, 7)  [qx, qy, qz, qw, px, py, pz]
   modality_mask  (B, N, M)  True where the (node, modality) input is present and kept
-Outputs: mean (B, 2) in cm (x, z), covariance (B, 2, 2) in cm^2.
+Outputs: mean (B, 2) in cm (x, z), covariance (B, 2, 2) in cm^2, float32. The activations are in `spec.dtype`
+(`config.train.compute_dtype`; apply with `models.compute_variables`).
 
 `config.model.conditioning` picks how the pose enters (none, condconv, cln, condconv+cln, pose_token,
 cross_attention; models/encoders.py). Token layout is static: every (modality, node) always owns its slots (K
@@ -75,7 +76,7 @@ class FlexLoc(nn.Module):
     s = self.spec
     check_inputs(s, inputs, pose7, modality_mask)
     b, n = pose7.shape[:2]
-    pose = pose7.reshape(b * n, 7).astype(jnp.float32)                 # (B*N, 7) nodes folded into batch
+    pose = pose7.reshape(b * n, 7).astype(s.dtype)                     # (B*N, 7) nodes folded into batch
     tokens, token_mask = [], []
     for mi, modality in enumerate(s.modalities):
       avail = modality_mask[:, :, mi].reshape(b * n)                    # (B*N,)
@@ -85,7 +86,7 @@ class FlexLoc(nn.Module):
       encode = lambda mdl, x, avail, pose, modality=modality: encode_slot(mdl.spec, modality, x, avail, pose,
                                                                            train=train)
       tok = skip_if_absent(self, s, modality, jnp.any(avail), encode,
-                           jax.ShapeDtypeStruct((b * n, kt, s.token_dim), jnp.float32), x, avail, pose)
+                           jax.ShapeDtypeStruct((b * n, kt, s.token_dim), s.dtype), x, avail, pose)
       tokens.append(tok.reshape(b, n * kt, s.token_dim))                # node-major, then kernel
       token_mask.append(jnp.repeat(modality_mask[:, :, mi], kt, axis=1))  # (B, N*kt)
     tokens = jnp.concatenate(tokens, axis=1)                            # (B, T, D), modality-major
@@ -96,8 +97,10 @@ class FlexLoc(nn.Module):
     f = s.fusion
     fused = TransformerEncoder(f.depth, f.heads, f.dim_head, f.mlp_dim, f.dropout, affine_norm=True,
                                name="fusion")(tokens, train=train, key_mask=token_mask)
-    w = token_mask.astype(fused.dtype)[..., None]
-    pooled = jnp.sum(fused * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)  # masked mean (B, D)
+    w = token_mask.astype(jnp.float32)[..., None]                       # the pooling sums in float32
+    pooled = jnp.sum(fused.astype(jnp.float32) * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
+    pooled = pooled.astype(fused.dtype)                                 # masked mean (B, D)
+    # The head's outputs are float32 whatever the compute dtype (heads.GaussianHead), so is the loss.
     return GaussianHead(s.head_hidden, s.mean_scale_cm, s.cov_init_std_cm, name="head")(pooled)
 
   # What the trainer and the evaluation ask of every model (late.LateFusion has the same methods). They use

@@ -61,7 +61,9 @@ def local_gaussian_from_logits(mean_logits, cov_logits, mean_scale):
 
 
 class LocalGaussianHead(nn.Module):
-  """Adapter token (R, D) -> local 3-D Gaussian: mean (R, 3) cm within +-mean_scale, covariance (R, 3, 3)."""
+  """Adapter token (R, D) -> local 3-D Gaussian: mean (R, 3) cm within +-mean_scale, covariance (R, 3, 3).
+  The logits are cast to float32 before the Gaussian is built: the outputs and the loss are float32 under
+  every compute dtype."""
   hidden: int
   mean_scale: Sequence[float]
   cov_init_std_cm: float = 0.0  # as heads.GaussianHead: the starting standard deviations (0: no offset)
@@ -69,8 +71,9 @@ class LocalGaussianHead(nn.Module):
   @nn.compact
   def __call__(self, x):
     h = gelu(Linear(self.hidden, xavier=True, name="hidden")(x))
-    cov_logits = Linear(6, name="cov")(h) + cov_logit_offset(self.cov_init_std_cm, 3, 3)
-    return local_gaussian_from_logits(Linear(3, name="mean")(h), cov_logits, tuple(self.mean_scale))
+    cov_logits = Linear(6, name="cov")(h).astype(jnp.float32) + cov_logit_offset(self.cov_init_std_cm, 3, 3)
+    mean_logits = Linear(3, name="mean")(h).astype(jnp.float32)
+    return local_gaussian_from_logits(mean_logits, cov_logits, tuple(self.mean_scale))
 
 
 class LateFusion(nn.Module):
@@ -99,6 +102,7 @@ class LateFusion(nn.Module):
         return LocalGaussianHead(s.head_hidden, tuple(s.late_mean_scale_cm), s.cov_init_std_cm,
                                  name=f"{modality}_head")(tok)
 
+      # The heads' outputs are float32 under every compute dtype (LocalGaussianHead).
       shapes = (jax.ShapeDtypeStruct((b * n, 3), jnp.float32), jax.ShapeDtypeStruct((b * n, 3, 3), jnp.float32))
       mean, cov = skip_if_absent(self, s, modality, jnp.any(avail), observe, shapes, x, avail)
       means.append(mean.reshape(b, n, 3))

@@ -1,7 +1,8 @@
-"""`ModelSpec`: everything a model needs from `config.model` and `config.data`, checked, with the values derived
-from them computed here. The config files hold every default; what follows from them (which encoders may be
-skipped, transformer sizes, token counts) is derived in `ModelSpec.from_config` and the methods below, so an
-override on the command line (`--config.model.cnn_conv=xla`) changes what depends on it too.
+"""`ModelSpec`: everything a model needs from `config.model`, `config.data` and `config.train.compute_dtype`,
+checked, with the values derived from them computed here. The config files hold every default; what follows
+from them (which encoders may be skipped, transformer sizes, token counts) is derived in
+`ModelSpec.from_config` and the methods below, so an override on the command line
+(`--config.model.cnn_conv=xla`) changes what depends on it too.
 
 Shape letters: B samples, N nodes, M modalities, K tokens per slot, D token width.
 """
@@ -11,6 +12,7 @@ import dataclasses
 from typing import Optional, Sequence
 
 import jax
+import jax.numpy as jnp
 
 from flexloc_jax.nn.backbones import CNN_CONVS, RESNET_CONVS, ResNet18, TransformerSpec
 from flexloc_jax.nn.transformer import TransformerEncoder
@@ -22,6 +24,7 @@ IMAGE_MODALITIES = ("camera", "depth")
 IMAGE_BACKBONES = ("resnet18", "cnn", "vit")
 CNN_NORMS = ("batch", "layer")
 COND_PREFIX = "cond_"  # Every pose network's module name starts with this (counted as conditioning params).
+COMPUTE_DTYPES = ("float32", "bfloat16")  # config.train.compute_dtype: the activations' dtype (params stay f32)
 
 
 def resolve_convs(cnn_conv: str, resnet_conv: str, backend: Optional[str] = None) -> tuple[str, str]:
@@ -85,6 +88,13 @@ class ModelSpec:
   late_mean_scale_cm: Sequence[float] = (400.0, 250.0, 600.0)
   skip_dropped: bool = True  # Skip (lax.cond) a modality's encoder when no sample of the batch has it.
   bn_groups: int = 1  # Image backbones' BatchNorm statistics per node (N) or over all rows (1).
+  compute_dtype: str = "float32"  # COMPUTE_DTYPES: activations and the params' apply-time copy (`dtype`)
+
+  @property
+  def dtype(self) -> jnp.dtype:
+    """The activations' dtype: inputs, the params' copy at apply time (`models.compute_params`) and every
+    layer's output. Statistics (norms, softmax), batch_stats and the model's outputs stay float32."""
+    return jnp.dtype(self.compute_dtype)
 
   @property
   def condconv(self) -> bool:
@@ -150,6 +160,8 @@ class ModelSpec:
     _check(m.cnn_conv in CNN_CONVS + ("auto",), "model.cnn_conv", f"one of {CNN_CONVS + ('auto',)}", m.cnn_conv)
     _check(m.resnet_conv in RESNET_CONVS + ("auto",), "model.resnet_conv", f"one of {RESNET_CONVS + ('auto',)}",
            m.resnet_conv)
+    _check(config.train.compute_dtype in COMPUTE_DTYPES, "train.compute_dtype", f"one of {COMPUTE_DTYPES}",
+           config.train.compute_dtype)
     cnn_conv, resnet_conv = resolve_convs(m.cnn_conv, m.resnet_conv)
     if m.image_backbone == "vit":
       for name, hw in (("camera_hw", d.camera_hw), ("depth_hw", d.depth_hw)):
@@ -177,7 +189,8 @@ class ModelSpec:
                head_hidden=m.head_hidden or m.token_dim, mean_scale_cm=m.mean_scale_cm,
                cov_init_std_cm=float(m.cov_init_std_cm),
                late_mean_scale_cm=tuple(float(v) for v in m.late_mean_scale_cm),
-               bn_groups=int(d.num_nodes) if m.batchnorm_per_node else 1)
+               bn_groups=int(d.num_nodes) if m.batchnorm_per_node else 1,
+               compute_dtype=str(config.train.compute_dtype))
 
 
 def _check(ok: bool, key: str, expected: str, got) -> None:

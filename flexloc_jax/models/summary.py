@@ -42,10 +42,11 @@ def forward_flops(config, variables=None) -> float:
 
 
 def canonical_config(config) -> ml_collections.ConfigDict:
-  """`config` with every convolution as XLA's direct convolution: the same model and parameters, counted by
-  the direct-convolution convention."""
+  """`config` with every convolution as XLA's direct convolution, in float32: the same model and parameters,
+  counted by the direct-convolution convention (and without a reduced compute dtype's casts)."""
   canonical = ml_collections.ConfigDict(config.to_dict())
   canonical.model.cnn_conv = canonical.model.resnet_conv = "xla"
+  canonical.train.compute_dtype = "float32"
   return canonical
 
 

@@ -1,5 +1,6 @@
-"""Model variables without training: dummy inputs, initialisation, abstract shapes, and masks and counts over
-the parameter tree (frozen ResNet stages, CLN's pose networks, conditioning parameters)."""
+"""Model variables without training: dummy inputs, initialisation, abstract shapes, the params' compute-dtype
+copy (`compute_params`), and masks and counts over the parameter tree (frozen ResNet stages, CLN's pose
+networks, conditioning parameters)."""
 from __future__ import annotations
 
 import flax.linen as nn
@@ -55,6 +56,23 @@ def abstract_variables(model: nn.Module, config, batch_size: int = 1):
 
 
 INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def compute_params(params, spec: ModelSpec):
+  """`params` as the model computes with them: every floating leaf cast to `spec.dtype` (unchanged under
+  float32). The train state and the optimizer keep the float32 params; this copy is made inside the traced
+  step, so the gradients flow back through the cast to them in float32."""
+  dtype = spec.dtype
+  if dtype == jnp.float32:
+    return params
+  cast = lambda p: p.astype(dtype) if jnp.issubdtype(p.dtype, jnp.floating) else p
+  return jax.tree.map(cast, params)
+
+
+def compute_variables(variables, spec: ModelSpec):
+  """{'params', 'batch_stats'} for `model.apply`: the params by `compute_params`, the BatchNorm running
+  statistics as they are (float32: BatchNorm computes its statistics in float32, nn/layers.py)."""
+  return {**variables, "params": compute_params(variables["params"], spec)}
 
 
 def _path_names(path) -> list[str]:

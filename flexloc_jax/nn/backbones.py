@@ -165,8 +165,8 @@ class TokenBackbone(nn.Module):
     x = layer_norm(tokens) if self.input_norm else tokens
     x = Linear(s.dim, name="embed")(x)                                # (B, T, dim)
     x = layer_norm(x) if self.embed_norm else x
-    cls = self.param("cls", nn.initializers.normal(1.0), (1, 1, s.dim))
-    pos = self.param("pos", nn.initializers.normal(1.0), (1, s.pos_len, s.dim))
+    cls = self.param("cls", nn.initializers.normal(1.0), (1, 1, s.dim)).astype(x.dtype)
+    pos = self.param("pos", nn.initializers.normal(1.0), (1, s.pos_len, s.dim)).astype(x.dtype)
     x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, s.dim)), x], axis=1) + pos[:, : n + 1]
     if pose_token is not None:
       x = jnp.concatenate([x, pose_token[:, None, :]], axis=1)

@@ -21,7 +21,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from flexloc_jax.nn.layers import LN_EPS, Linear, gelu, layer_norm
+from flexloc_jax.nn.layers import LN_EPS, Linear, gelu, layer_norm, wide_dtype
 
 
 def _cond_conv1d_one(x: jax.Array, kernels: jax.Array, biases: jax.Array) -> jax.Array:
@@ -98,16 +98,19 @@ class PoseExpand(nn.Module):
 
 def cond_affine(x: jax.Array, gamma_beta: jax.Array) -> jax.Array:
   """`(1 + dgamma) * x + dbeta` with ONE (dgamma, dbeta) scalar pair per sample (gamma_beta (B, 2)),
-  broadcast over every other axis of x (B, ...): the conditional part of a conditional norm."""
+  broadcast over every other axis of x (B, ...): the conditional part of a conditional norm. Returned in
+  x's dtype."""
   if gamma_beta.shape != (x.shape[0], 2):
     raise ValueError(f"conditional norm: gamma_beta must be (B, 2) = ({x.shape[0]}, 2), got {gamma_beta.shape}")
   bshape = (x.shape[0],) + (1,) * (x.ndim - 1)
-  return x * (1.0 + gamma_beta[:, 0].reshape(bshape)) + gamma_beta[:, 1].reshape(bshape)
+  y = x * (1.0 + gamma_beta[:, 0].reshape(bshape)) + gamma_beta[:, 1].reshape(bshape)
+  return y.astype(x.dtype)
 
 
 def cond_norm(x: jax.Array, gamma_beta: jax.Array, num_axes: int, eps: float = LN_EPS) -> jax.Array:
   """Conditional normalisation: normalise each sample over the trailing `num_axes` axes, then
-  `y = (1 + dgamma) * x_hat + dbeta` with ONE scalar pair per sample.
+  `y = (1 + dgamma) * x_hat + dbeta` with ONE scalar pair per sample. Computed in `wide_dtype` (float32 for a
+  bfloat16 `x`), returned in x's dtype.
 
   num_axes=1 on (B, T, D) is the reference's ConditionalLN(dim) in the transformers (per token); num_axes=3
   on (B, H, W, C) is ConditionalLN((1,1,1)) replacing ResNet's bn1/bn2 (per sample over C, H, W).
@@ -116,4 +119,5 @@ def cond_norm(x: jax.Array, gamma_beta: jax.Array, num_axes: int, eps: float = L
     x: (B, ...) activations.
     gamma_beta: (B, 2) the (dgamma, dbeta) pair of this layer for each sample.
   """
-  return cond_affine(layer_norm(x, num_axes, eps), gamma_beta)
+  xf = x.astype(wide_dtype(x.dtype))
+  return cond_affine(layer_norm(xf, num_axes, eps), gamma_beta.astype(xf.dtype)).astype(x.dtype)

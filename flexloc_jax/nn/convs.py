@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import AxisType, NamedSharding, PartitionSpec as P
 
+from flexloc_jax.nn.layers import wide_dtype
+
 CONV_IMPLS = ("xla", "patches", "winograd")  # Conv2d impls; every one has the same parameters.
 
 # torchvision's conv init: kaiming_normal_(mode='fan_out', nonlinearity='relu').
@@ -160,6 +162,8 @@ def winograd_conv(x: jax.Array, kernel: jax.Array, tile: int = 4) -> jax.Array:
   the same ops (transforms and batched matmuls again). Float32 error against the direct convolution is ~1e-6
   (tile 2) and ~1e-5 (tile 4) of the output's scale; in float64 it is exact to rounding
   (tests/test_models.py). H and W need not be multiples of the tile: the padded border tiles are cropped.
+  For a bfloat16 x the transforms run in float32 and only the matmuls in bfloat16; tile 4's transformed
+  operands still lose too much in 8 mantissa bits, so `Conv2d` takes tile 2 at most there.
   """
   if tile not in _WINOGRAD:
     raise ValueError(f"winograd_conv: tile {tile}; expected one of {WINOGRAD_TILES}")
@@ -169,7 +173,9 @@ def winograd_conv(x: jax.Array, kernel: jax.Array, tile: int = 4) -> jax.Array:
   b, h, w, c = x.shape
   o, m, alpha = kernel.shape[-1], tile, tile + 2
   th, tw = -(-h // m), -(-w // m)
-  xp = jnp.pad(x, ((0, 0), (1, 1 + m * th - h), (1, 1 + m * tw - w), (0, 0)))
+  # The transforms run in float32 at least, the batched matmuls in x's dtype (the compute dtype).
+  dtype, wide = x.dtype, wide_dtype(x.dtype)
+  xp = jnp.pad(x.astype(wide), ((0, 0), (1, 1 + m * th - h), (1, 1 + m * tw - w), (0, 0)))
 
   def input_transform(a, axis, tiles):  # the alpha windows (stride m) along `axis` -> (alpha, ...) B^T d
     return _combine(_WINOGRAD_BT[m], _strided_views(a, axis, alpha, tiles, m))
@@ -179,14 +185,14 @@ def winograd_conv(x: jax.Array, kernel: jax.Array, tile: int = 4) -> jax.Array:
 
   # Both transformed operands are laid out (column point, row point, ...), the tiles' (b, i, j) flattened.
   v = input_transform(input_transform(xp, 1, th), 3, tw)
-  v = _reshape_carrying(v, (alpha * alpha, b * th * tw, c), 2, 1)
-  u = kernel_transform(kernel_transform(kernel, 0), 1).reshape(alpha * alpha, c, o)
-  prod = jax.lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))))      # (alpha^2, tiles, O)
+  v = _reshape_carrying(v, (alpha * alpha, b * th * tw, c), 2, 1).astype(dtype)
+  u = kernel_transform(kernel_transform(kernel.astype(wide), 0), 1).reshape(alpha * alpha, c, o).astype(dtype)
+  prod = jax.lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,)))).astype(wide)  # (alpha^2, tiles, O)
   prod = _reshape_carrying(prod, (alpha, alpha, b, th, tw, o), 1, 2)
   rows = _combine(_WINOGRAD[m], [prod[:, i] for i in range(alpha)])   # (m rows, alpha cols, b, th, tw, O)
   y = _combine(_WINOGRAD[m], [rows[:, i] for i in range(alpha)])      # (m cols, m rows, b, th, tw, O)
   y = _reshape_carrying(y.transpose(2, 3, 1, 4, 0, 5), (b, m * th, m * tw, o), 0, 0)
-  return y[:, :h, :w]
+  return y[:, :h, :w].astype(dtype)
 
 
 def winograd_tile(batch: int, h: int, w: int, c: int) -> int:
@@ -221,7 +227,7 @@ class Conv2d(nn.Module):
   convs as 'patches' and larger kernels (the stem) as `conv_patch_grad`: no XLA convolution backward except
   the stem's input gradient, which nothing needs, so the ResNet runs as fast inside `lax.cond`).
   Its parameter is `kernel` (k, k, C, O), torchvision's init, so every impl has the same weights as
-  nn.Conv's."""
+  nn.Conv's. It computes in x's dtype (the compute dtype)."""
   features: int
   kernel_size: int
   stride: int
@@ -232,9 +238,11 @@ class Conv2d(nn.Module):
     if self.impl not in CONV_IMPLS:
       raise ValueError(f"{self.name}: conv impl {self.impl!r}; expected one of {CONV_IMPLS}")
     k = self.kernel_size
-    kernel = self.param("kernel", conv_init, (k, k, x.shape[-1], self.features))
+    kernel = self.param("kernel", conv_init, (k, k, x.shape[-1], self.features)).astype(x.dtype)
     if self.impl == "winograd":
       tile = winograd_tile(*x.shape) if (k, self.stride) == (3, 1) else 0
+      if jnp.finfo(x.dtype).bits < 32:
+        tile = min(tile, 2)  # tile 4 amplifies bfloat16's rounding many times over (winograd_conv)
       if tile:
         return winograd_conv(x, kernel, tile)
       # Kernels over 3x3 (the ResNet stem) as conv_patch_grad: their patch matrix would be k^2 C / stride^2

@@ -55,7 +55,8 @@ def cov_logit_offset(std_cm: float, num_diag: int, num_off: int) -> jax.Array:
 
 
 class GaussianHead(nn.Module):
-  """Fused feature (B, D) -> 2-D Gaussian: mean (B, 2) in cm within +-mean_scale, covariance (B, 2, 2).
+  """Fused feature (B, D) -> 2-D Gaussian: mean (B, 2) in cm within +-mean_scale, covariance (B, 2, 2), both
+  float32 for any dtype of the feature.
 
   `cov_init_std_cm` > 0 starts the predicted standard deviations near that value instead of ~0.7 cm: with
   the reference's start the NLL first spends hundreds of Adam steps growing the covariance (its logits move
@@ -70,8 +71,10 @@ class GaussianHead(nn.Module):
     chex.assert_rank(x, 2)  # (B, D) pooled fused feature
     h = gelu(Linear(self.hidden, xavier=True, name="hidden_0")(x))
     h = gelu(Linear(self.hidden, xavier=True, name="hidden_1")(h))
-    cov_logits = Linear(3, name="cov")(h) + cov_logit_offset(self.cov_init_std_cm, 2, 1)
-    return gaussian_from_logits(Linear(2, name="mean")(h), cov_logits, self.mean_scale)
+    # float32 logits: the Gaussian, and so the loss, are float32 whatever the compute dtype of `x`.
+    cov_logits = Linear(3, name="cov")(h).astype(jnp.float32) + cov_logit_offset(self.cov_init_std_cm, 2, 1)
+    mean_logits = Linear(2, name="mean")(h).astype(jnp.float32)
+    return gaussian_from_logits(mean_logits, cov_logits, self.mean_scale)
 
 
 def gaussian_nll(mean, cov, target):

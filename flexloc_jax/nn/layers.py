@@ -41,9 +41,9 @@ class Linear(nn.Module):
     kinit = nn.initializers.xavier_uniform() if self.xavier else torch_uniform(fan_in)
     binit = torch_uniform(fan_in)
     kernel = self.param("kernel", kinit, (fan_in, self.features))
-    y = jnp.dot(x, kernel)
+    y = jnp.dot(x, kernel.astype(x.dtype))  # in x's dtype (the compute dtype), whatever the params'
     if self.use_bias:
-      y = y + self.param("bias", binit, (self.features,))
+      y = y + self.param("bias", binit, (self.features,)).astype(x.dtype)
     return y
 
 
@@ -52,12 +52,20 @@ def gelu(x: jax.Array) -> jax.Array:
   return nn.gelu(x, approximate=False)
 
 
+def wide_dtype(dtype) -> jnp.dtype:
+  """At least float32 (a wider dtype is kept): what norms, softmaxes and Winograd's transforms compute in,
+  since 8 mantissa bits lose too much in a mean, a variance, an exponential sum or a transform's sums."""
+  return jnp.promote_types(dtype, jnp.float32)
+
+
 def layer_norm(x: jax.Array, num_axes: int = 1, eps: float = LN_EPS) -> jax.Array:
-  """Non-affine normalisation over the trailing `num_axes` axes (biased variance), per sample."""
+  """Non-affine normalisation over the trailing `num_axes` axes (biased variance), per sample; computed in
+  `wide_dtype`, returned in x's dtype."""
   axes = tuple(range(x.ndim - num_axes, x.ndim))
-  mean = jnp.mean(x, axis=axes, keepdims=True)
-  var = jnp.mean(jnp.square(x - mean), axis=axes, keepdims=True)
-  return (x - mean) * jax.lax.rsqrt(var + eps)
+  xf = x.astype(wide_dtype(x.dtype))
+  mean = jnp.mean(xf, axis=axes, keepdims=True)
+  var = jnp.mean(jnp.square(xf - mean), axis=axes, keepdims=True)
+  return ((xf - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype)
 
 
 DROPOUT_BITS = 16  # Uniform bits per element: four elements per threefry2x32 evaluation.
@@ -131,6 +139,9 @@ class BatchNorm(nn.Module):
   node-minor), each normalised with its own batch statistics, and the running statistics updated once per
   group, group 0 first. That is what running each group through the layer in turn does: the reference runs
   each node's images through its ResNet separately (docs/ARCHITECTURE.md, "BatchNorm in training").
+
+  The statistics, their running updates and the normalisation are computed in `wide_dtype` (float32 for a
+  bfloat16 `x`); the output has x's dtype.
   """
   momentum: float = 0.1  # PyTorch convention: new = (1 - m) * old + m * batch.
   eps: float = LN_EPS
@@ -138,13 +149,15 @@ class BatchNorm(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool, sample_weight: Optional[jax.Array] = None) -> jax.Array:
-    c = x.shape[-1]
-    scale = self.param("scale", nn.initializers.ones, (c,))
-    bias = self.param("bias", nn.initializers.zeros, (c,))
+    c, out_dtype = x.shape[-1], x.dtype
+    dtype = wide_dtype(x.dtype)
+    x = x.astype(dtype)
+    scale = self.param("scale", nn.initializers.ones, (c,)).astype(dtype)
+    bias = self.param("bias", nn.initializers.zeros, (c,)).astype(dtype)
     ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
     ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
     if not train:
-      return (x - ra_mean.value) * jax.lax.rsqrt(ra_var.value + self.eps) * scale + bias
+      return ((x - ra_mean.value) * jax.lax.rsqrt(ra_var.value + self.eps) * scale + bias).astype(out_dtype)
     g = self.groups
     if x.shape[0] % g:
       raise ValueError(f"BatchNorm: {x.shape[0]} rows do not divide into groups={g}")
@@ -178,8 +191,8 @@ class BatchNorm(nn.Module):
     if not self.is_initializing():
       ra_mean.value, ra_var.value = r_mean, r_var
     if g == 1:
-      return (x - means[0]) * jax.lax.rsqrt(variances[0] + self.eps) * scale + bias
+      return ((x - means[0]) * jax.lax.rsqrt(variances[0] + self.eps) * scale + bias).astype(out_dtype)
     mean, var = jnp.stack(means), jnp.stack(variances)                          # (G, C)
     bshape = (1, g) + (1,) * (x.ndim - 2) + (c,)
     y = (xg - mean.reshape(bshape)) * jax.lax.rsqrt(var.reshape(bshape) + self.eps) * scale + bias
-    return y.reshape(x.shape)
+    return y.reshape(x.shape).astype(out_dtype)

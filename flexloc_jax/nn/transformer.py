@@ -14,14 +14,15 @@ import jax
 import jax.numpy as jnp
 
 from flexloc_jax.nn.conditional import cond_norm
-from flexloc_jax.nn.layers import LN_EPS, Dropout, Linear, gelu, layer_norm
+from flexloc_jax.nn.layers import LN_EPS, Dropout, Linear, gelu, layer_norm, wide_dtype
 
 NEG_INF = -1e30  # Finite, so an all-masked row gives a uniform softmax instead of NaN.
 
 
 class Attention(nn.Module):
   """Multi-head attention: qkv Linear(D -> 3*H*dh, no bias), softmax(q k^T / sqrt(dh)), dropout on the
-  probabilities, output Linear(H*dh -> D) and dropout. `context` (B, Tc, D) switches to cross-attention."""
+  probabilities, output Linear(H*dh -> D) and dropout. `context` (B, Tc, D) switches to cross-attention.
+  The softmax runs in float32 at least (`wide_dtype`), the matmuls in the activations' dtype."""
   heads: int
   dim_head: int
   dropout: float = 0.0
@@ -39,9 +40,10 @@ class Attention(nn.Module):
     split = lambda a: a.reshape(a.shape[0], a.shape[1], self.heads, self.dim_head)
     q, k, v = split(q), split(k), split(v)                               # (B, T, H, dh)
     logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) * (self.dim_head ** -0.5)
+    logits = logits.astype(wide_dtype(logits.dtype))                   # softmax in float32 at least
     if key_mask is not None:                                             # key_mask (B, Tk): True = attend
       logits = jnp.where(key_mask[:, None, None, :], logits, NEG_INF)
-    probs = jax.nn.softmax(logits, axis=-1)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     probs = Dropout(self.dropout)(probs, deterministic=not train)
     out = jnp.einsum("bhqk,bkhd->bqhd", probs, v).reshape(b, t, inner)
     out = Linear(d, name="out")(out)
@@ -81,7 +83,7 @@ class TransformerEncoder(nn.Module):
     if cln is not None:
       return cond_norm(x, cln[:, layer], num_axes=1)
     if self.affine_norm:
-      return nn.LayerNorm(epsilon=LN_EPS, name=name)(x)
+      return nn.LayerNorm(epsilon=LN_EPS, dtype=x.dtype, name=name)(x)  # statistics in float32, out in x's
     return layer_norm(x)
 
   @nn.compact

@@ -160,7 +160,8 @@ def _pretrain_key(cfg, seed: int, idx) -> str:
   d = cfg.to_dict()
   parts = {"data": {k: v for k, v in d["data"].items() if k not in ("cache_dir", "simulate_if_missing")},
            "model": d["model"], "pretrain": {k: v for k, v in d["pretrain"].items() if k != "cache_dir"},
-           "train": {k: d["train"][k] for k in ("batch_size", "learning_rate", "mse_weight", "grad_clip_norm")},
+           "train": {k: d["train"][k] for k in ("batch_size", "learning_rate", "mse_weight", "grad_clip_norm",
+                                                 "compute_dtype")},
            "seed": seed, "frames": hashlib.sha256(np.asarray(idx, np.int64).tobytes()).hexdigest()}
   parts["data"]["root"] = os.path.abspath(parts["data"]["root"])
   return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]

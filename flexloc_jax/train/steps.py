@@ -65,9 +65,11 @@ def make_train_step(model, config, tx: optax.GradientTransformation) -> Callable
       # Frozen stages get no weight gradients: stop_gradient lets XLA drop their backward entirely (with
       # the stem and layer1..K frozen, nothing before layer K+1 needs a gradient at all).
       params = jax.tree.map(lambda p, keep: p if keep else jax.lax.stop_gradient(p), params, trainable)
+      # The model computes in train.compute_dtype on a cast copy of the float32 params (the gradients come
+      # back through the cast in float32, for the float32 optimizer state); its outputs and the loss are float32.
       outputs, updates = model.apply(
-          {"params": params, "batch_stats": state.batch_stats}, inputs, batch["pose7"], mask, train=True,
-          rngs={"dropout": dropout_rng}, mutable=["batch_stats"])
+          {"params": models.compute_params(params, model.spec), "batch_stats": state.batch_stats}, inputs,
+          batch["pose7"], mask, train=True, rngs={"dropout": dropout_rng}, mutable=["batch_stats"])
       loss, terms = model.loss(outputs, batch, mask, weight, t.mse_weight)
       return loss, (terms, updates.get("batch_stats", state.batch_stats))
 
