@@ -141,6 +141,7 @@ def _model(variant: str, size: str) -> ml_collections.ConfigDict:
   m.kernel_size = 5                  # CondConv: S taps, 'same' padding.
   m.hyper_hidden = (64, 128)         # CondConv hypernetwork trunk widths (7 -> 64 -> 128).
   m.pose_expand_hidden = 16          # CLN PoseExpand hidden width (7 -> 16 -> 16 -> 2L).
+  m.pose_context_tokens = 4          # cross_attention: tokens the pose is embedded into (the keys attended to).
   # Head.
   m.head_hidden = 0                  # Gaussian head hidden width (two distinct layers); 0 = token_dim.
   m.mean_scale_cm = 200.0            # Mean = (sigmoid - 0.5) * 2 * scale: predictions span +-200 cm.

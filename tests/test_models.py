@@ -274,6 +274,23 @@ def test_head_starts_at_the_configured_std():
     np.testing.assert_allclose(np.sqrt(np.asarray(cov)[:, [0, 1], [0, 1]]), want, rtol=1e-5)
 
 
+def test_head_std_moves_in_units_of_its_starting_std():
+  """The covariance is expressed in units of cov_init_std_cm: d(std)/d(cov bias) at the start is
+  s * sigmoid(inverse_softplus(1)) = s * (1 - 1/e), so an Adam step of ~lr on the bias moves the std by a
+  fraction of s (an additive offset in cm moved it by ~lr cm: the std stayed at its start)."""
+  x = jnp.ones((1, 8))
+  for std in (50.0, 10.0):
+    head = heads.GaussianHead(hidden=8, cov_init_std_cm=std)
+    params = jax.tree.map(jnp.zeros_like, head.init(jax.random.key(0), x))
+
+    def chol00(bias):
+      p = jax.tree.map(lambda a: a, params)
+      p["params"]["cov"]["bias"] = p["params"]["cov"]["bias"].at[0].set(bias)
+      return jnp.sqrt(head.apply(p, x)[1][0, 0, 0] - 1.0)  # cov = L L^T + I; L[0,0] = std along x
+
+    np.testing.assert_allclose(float(jax.grad(chol00)(0.0)), std * (1 - np.exp(-1.0)), rtol=1e-5)
+
+
 def _np_conv3x3_s2(x, w):
   """Independent reference: (B, H, W, Ci) * (3, 3, Ci, Co), pad 1, stride 2, by explicit taps in numpy."""
   xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
@@ -522,3 +539,24 @@ def test_unknown_conv_impl_is_a_config_error(key):
   cfg.model[key] = "nope"
   with pytest.raises(ValueError, match=rf"config.model.{key}: expected one of \(.*\), got 'nope'"):
     models.ModelSpec.from_config(cfg)
+
+
+def test_cross_attention_attends_over_several_pose_tokens_with_weights_that_vary(tiny):
+  """The cross_attention baseline's queries (backbone tokens, adapter tokens) attend to P pose tokens: its
+  weights sum to 1 over the P keys and differ between queries and samples. With one key they would be 1."""
+  cfg, _, variables = tiny["cross_attention"]
+  cfg = config_lib.get_config("cross_attention", "tiny")
+  cfg.model.image_backbone, cfg.model.skip_dropped = "cnn", False  # sown values cannot leave a lax.cond branch
+  model = models.build_model(cfg)
+  inputs, pose, mask = _random_batch(cfg)
+  _, state = model.apply(variables, inputs, pose, mask, train=False, mutable=["intermediates"])
+  weights = [np.asarray(w) for w in jax.tree.leaves(state["intermediates"])]
+  p = cfg.model.pose_context_tokens
+  # One cross-attention per transformer block of the radar and audio backbones, one per camera / depth adapter.
+  assert len(weights) == 2 * cfg.model.vit_depth + 2 and p > 1
+  for w in weights:                                            # (B*N, H, T, P)
+    assert w.shape[-1] == p
+    np.testing.assert_allclose(w.sum(-1), 1.0, rtol=1e-5)
+    assert w.std(axis=0).max() > 1e-3                          # across samples (their poses differ)
+    assert np.abs(w - 1.0 / p).max() > 1e-3                    # not the uniform average
+  assert max(w.std(axis=2).max() for w in weights if w.shape[2] > 1) > 1e-4  # across queries of one sample

@@ -85,6 +85,14 @@ def skip_if_absent(mdl: nn.Module, spec: ModelSpec, modality: str, present, fn, 
   return nn.cond(present, fn, zeros, mdl, *operands)
 
 
+def pose_tokens(spec: ModelSpec, pose, dim: int, name: str):
+  """The pose (R, 7) embedded as `spec.pose_context_tokens` tokens (R, P, dim): one Linear(7 -> P * dim). The
+  cross-attention baseline attends to them; with one token its softmax would be 1 whatever the query, and the
+  block would only add a linear function of the pose."""
+  p = spec.pose_context_tokens
+  return Linear(p * dim, name=name)(pose).reshape(pose.shape[0], p, dim)
+
+
 def encode_slot(spec: ModelSpec, modality: str, x, avail, pose, *, train: bool):
   """One modality of every (sample, node) -> its fusion tokens (B*N, slot_tokens, D): backbone, adapter and
   the modality's pose conditioning. Call inside a module method: submodules are created in that module
@@ -94,21 +102,22 @@ def encode_slot(spec: ModelSpec, modality: str, x, avail, pose, *, train: bool):
   if s.cln:
     num = s.num_cln_layers(modality)
     kw["cln"] = PoseExpand(num, s.pose_expand_hidden, name=f"{COND_PREFIX}expand_{modality}")(pose)
-  if s.token_backbone(modality) and s.conditioning in ("pose_token", "cross_attention"):
-    emb = Linear(s.vit.dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)  # (B*N, dim)
-    kw["pose_token" if s.conditioning == "pose_token" else "pose_context"] = \
-        emb if s.conditioning == "pose_token" else emb[:, None]
+  if s.token_backbone(modality) and s.conditioning == "pose_token":
+    kw["pose_token"] = Linear(s.vit.dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)  # (B*N, dim)
+  if s.token_backbone(modality) and s.conditioning == "cross_attention":
+    kw["pose_context"] = pose_tokens(s, pose, s.vit.dim, f"{COND_PREFIX}pose_embed_{modality}")
   feat = encode_features(s, modality, x, avail, train=train, **kw)
   tok = Adapter(s.adapter_hidden, s.token_dim, name=f"{modality}_adapter")(feat)  # (B*N, D)
   if not s.token_backbone(modality) and s.conditioning in ("pose_token", "cross_attention"):
     # ResNet backbones have no tokens to extend, so their pose enters at the adapter token instead:
     # one cross-attention to the pose embedding (cross_attention) or an extra fusion token (pose_token).
-    emb = Linear(s.token_dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)[:, None]  # (B*N, 1, D)
     if s.conditioning == "cross_attention":
+      ctx = pose_tokens(s, pose, s.token_dim, f"{COND_PREFIX}pose_embed_{modality}")  # (B*N, P, D)
       tok = tok + Attention(s.fusion.heads, s.fusion.dim_head, s.fusion.dropout,
                             name=f"{COND_PREFIX}xattn_{modality}")(
-                                layer_norm(tok[:, None]), train=train, context=emb)[:, 0]
+                                layer_norm(tok[:, None]), train=train, context=ctx)[:, 0]
       return tok[:, None]
+    emb = Linear(s.token_dim, name=f"{COND_PREFIX}pose_embed_{modality}")(pose)[:, None]  # (B*N, 1, D)
     return jnp.concatenate([tok[:, None], emb], axis=1)             # (B*N, 2, D)
   if s.condconv:
     kernels, biases = CondConvHyperNet(s.num_kernels, s.kernel_size, s.hyper_hidden,

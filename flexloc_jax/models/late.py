@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from flexloc_jax.models.encoders import encode_features, skip_if_absent
 from flexloc_jax.models.flexloc import check_inputs
 from flexloc_jax.models.spec import ModelSpec
-from flexloc_jax.nn.heads import Adapter, cov_logit_offset
+from flexloc_jax.nn.heads import Adapter, cov_logit_offset, cov_scale
 from flexloc_jax.nn.layers import Linear, gelu
 
 CAR_HEIGHT_CM = 6.0          # Car (mocap) height above the floor; the batch has only its (x, z).
@@ -44,18 +44,20 @@ NO_OBSERVATION_VAR_CM2 = 1e6  # A frame with no available observer: mean (0, 0),
 XZ = (0, 2)                   # Ground-plane components of a 3-D position.
 
 
-def local_gaussian_from_logits(mean_logits, cov_logits, mean_scale):
-  """mean = (sigmoid(m) - 0.5) * 2 * scale (3,); cov = L L^T + I, L lower-triangular (softplus diagonal).
+def local_gaussian_from_logits(mean_logits, cov_logits, mean_scale, scale: float = 1.0):
+  """mean = (sigmoid(m) - 0.5) * 2 * scale (3,); cov = L L^T + I, L lower-triangular (softplus diagonal), its
+  entries in units of `scale` cm (heads.cov_scale; 1 the reference).
 
   mean_logits (..., 3), cov_logits (..., 6): 3 diagonal then (1,0), (2,0), (2,1) entries of L. The `+ I`
   is the early-fusion head's 1 cm^2 floor.
   """
   mean = (jax.nn.sigmoid(mean_logits) - 0.5) * 2.0 * jnp.asarray(mean_scale, mean_logits.dtype)
-  diag = jax.nn.softplus(cov_logits[..., :3])
+  diag = scale * jax.nn.softplus(cov_logits[..., :3])
+  off = scale * cov_logits[..., 3:]
   zero = jnp.zeros_like(diag[..., 0])
   rows = [jnp.stack([diag[..., 0], zero, zero], -1),
-          jnp.stack([cov_logits[..., 3], diag[..., 1], zero], -1),
-          jnp.stack([cov_logits[..., 4], cov_logits[..., 5], diag[..., 2]], -1)]
+          jnp.stack([off[..., 0], diag[..., 1], zero], -1),
+          jnp.stack([off[..., 1], off[..., 2], diag[..., 2]], -1)]
   chol = jnp.stack(rows, -2)                                           # (..., 3, 3)
   return mean, chol @ jnp.swapaxes(chol, -1, -2) + jnp.eye(3, dtype=chol.dtype)
 
@@ -73,7 +75,8 @@ class LocalGaussianHead(nn.Module):
     h = gelu(Linear(self.hidden, xavier=True, name="hidden")(x))
     cov_logits = Linear(6, name="cov")(h).astype(jnp.float32) + cov_logit_offset(self.cov_init_std_cm, 3, 3)
     mean_logits = Linear(3, name="mean")(h).astype(jnp.float32)
-    return local_gaussian_from_logits(mean_logits, cov_logits, tuple(self.mean_scale))
+    return local_gaussian_from_logits(mean_logits, cov_logits, tuple(self.mean_scale),
+                                      cov_scale(self.cov_init_std_cm))
 
 
 class LateFusion(nn.Module):

@@ -82,6 +82,7 @@ class ModelSpec:
   kernel_size: int = 5
   hyper_hidden: Sequence[int] = (64, 128)
   pose_expand_hidden: int = 16
+  pose_context_tokens: int = 4  # cross_attention: the tokens a pose is embedded into (encoders.pose_tokens)
   head_hidden: int = 256
   mean_scale_cm: float = 200.0
   cov_init_std_cm: float = 0.0
@@ -186,6 +187,7 @@ class ModelSpec:
                audio_window=m.audio_window, audio_hop=m.audio_hop, adapter_hidden=m.adapter_hidden,
                token_dim=m.token_dim, fusion=fusion, num_kernels=m.num_kernels, kernel_size=m.kernel_size,
                hyper_hidden=tuple(m.hyper_hidden), pose_expand_hidden=m.pose_expand_hidden,
+               pose_context_tokens=int(m.pose_context_tokens),
                head_hidden=m.head_hidden or m.token_dim, mean_scale_cm=m.mean_scale_cm,
                cov_init_std_cm=float(m.cov_init_std_cm),
                late_mean_scale_cm=tuple(float(v) for v in m.late_mean_scale_cm),

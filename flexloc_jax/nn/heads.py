@@ -27,15 +27,16 @@ class Adapter(nn.Module):
     return Linear(self.out, xavier=True, name="fc2")(h)
 
 
-def gaussian_from_logits(mean_logits, cov_logits, mean_scale):
-  """mean = (sigmoid(m) - 0.5) * 2 * scale; cov = L L^T + I with L = [[sp(c0), 0], [c2, sp(c1)]].
+def gaussian_from_logits(mean_logits, cov_logits, mean_scale, cov_scale: float = 1.0):
+  """mean = (sigmoid(m) - 0.5) * 2 * scale; cov = L L^T + I with L = cov_scale * [[sp(c0), 0], [c2, sp(c1)]].
 
-  Args: mean_logits (..., 2), cov_logits (..., 3), mean_scale scalar or (2,). Returns mean (..., 2),
-  cov (..., 2, 2), in the units of `mean_scale` (cm). The `+ I` keeps cov positive definite (1 cm^2 floor).
+  Args: mean_logits (..., 2), cov_logits (..., 3), mean_scale scalar or (2,), cov_scale the unit of L in cm
+  (1: the reference). Returns mean (..., 2), cov (..., 2, 2), in the units of `mean_scale` (cm). The `+ I`
+  keeps cov positive definite (1 cm^2 floor).
   """
   mean = (jax.nn.sigmoid(mean_logits) - 0.5) * 2.0 * jnp.asarray(mean_scale, mean_logits.dtype)
-  d0, d1 = jax.nn.softplus(cov_logits[..., 0]), jax.nn.softplus(cov_logits[..., 1])
-  off = cov_logits[..., 2]
+  d0, d1 = cov_scale * jax.nn.softplus(cov_logits[..., 0]), cov_scale * jax.nn.softplus(cov_logits[..., 1])
+  off = cov_scale * cov_logits[..., 2]
   zero = jnp.zeros_like(d0)
   chol = jnp.stack([jnp.stack([d0, zero], -1), jnp.stack([off, d1], -1)], -2)  # (..., 2, 2) lower
   cov = chol @ jnp.swapaxes(chol, -1, -2) + jnp.eye(2, dtype=chol.dtype)
@@ -47,10 +48,22 @@ def inverse_softplus(y: float) -> float:
   return float(y + math.log(-math.expm1(-y)))
 
 
+def cov_scale(std_cm: float) -> float:
+  """The unit (cm) of the Cholesky factor's entries: `std_cm` when it is set, else 1 cm (the reference).
+
+  A head that starts its standard deviations at `std_cm` expresses them in units of `std_cm`, so that Adam,
+  whose steps move a logit by about the learning rate whatever its scale, changes a std by a fraction of
+  itself per step. With an additive offset instead (std = softplus(logit + ~std_cm), in cm), a step moves
+  the std by about lr x (the layer's input size) cm: hundreds of steps for a few cm, and the std stays at its
+  start for a whole cpu-size run."""
+  return float(std_cm) if std_cm > 0 else 1.0
+
+
 def cov_logit_offset(std_cm: float, num_diag: int, num_off: int) -> jax.Array:
   """Constant added to the covariance logits so that at initialisation (logits ~ 0) each diagonal entry of
-  the Cholesky factor is ~`std_cm`; 0 (no offset, the reference) when `std_cm` is 0."""
-  o = inverse_softplus(std_cm) if std_cm > 0 else 0.0
+  the Cholesky factor, in units of `cov_scale(std_cm)`, is 1 (a std of ~`std_cm`); 0 (no offset, the
+  reference) when `std_cm` is 0."""
+  o = inverse_softplus(1.0) if std_cm > 0 else 0.0
   return jnp.array([o] * num_diag + [0.0] * num_off, jnp.float32)
 
 
@@ -60,7 +73,8 @@ class GaussianHead(nn.Module):
 
   `cov_init_std_cm` > 0 starts the predicted standard deviations near that value instead of ~0.7 cm: with
   the reference's start the NLL first spends hundreds of Adam steps growing the covariance (its logits move
-  ~lr per step and must reach ~100 for cm-scale errors), during which no model learns from its inputs.
+  ~lr per step and must reach ~100 for cm-scale errors), during which no model learns from its inputs. The
+  covariance is then expressed in units of that value (`cov_scale`), so it keeps learning from there.
   """
   hidden: int = 256
   mean_scale: float = 200.0
@@ -74,7 +88,7 @@ class GaussianHead(nn.Module):
     # float32 logits: the Gaussian, and so the loss, are float32 whatever the compute dtype of `x`.
     cov_logits = Linear(3, name="cov")(h).astype(jnp.float32) + cov_logit_offset(self.cov_init_std_cm, 2, 1)
     mean_logits = Linear(2, name="mean")(h).astype(jnp.float32)
-    return gaussian_from_logits(mean_logits, cov_logits, self.mean_scale)
+    return gaussian_from_logits(mean_logits, cov_logits, self.mean_scale, cov_scale(self.cov_init_std_cm))
 
 
 def gaussian_nll(mean, cov, target):

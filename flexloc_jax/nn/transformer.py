@@ -21,7 +21,9 @@ NEG_INF = -1e30  # Finite, so an all-masked row gives a uniform softmax instead 
 
 class Attention(nn.Module):
   """Multi-head attention: qkv Linear(D -> 3*H*dh, no bias), softmax(q k^T / sqrt(dh)), dropout on the
-  probabilities, output Linear(H*dh -> D) and dropout. `context` (B, Tc, D) switches to cross-attention.
+  probabilities, output Linear(H*dh -> D) and dropout. `context` (B, Tc, D) switches to cross-attention;
+  its weights (B, H, T, Tc) are then sown as intermediates `attention_weights` (apply with
+  mutable=["intermediates"] to read them; with model.skip_dropped False, as a lax.cond branch cannot sow).
   The softmax runs in float32 at least (`wide_dtype`), the matmuls in the activations' dtype."""
   heads: int
   dim_head: int
@@ -44,6 +46,8 @@ class Attention(nn.Module):
     if key_mask is not None:                                             # key_mask (B, Tk): True = attend
       logits = jnp.where(key_mask[:, None, None, :], logits, NEG_INF)
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    if context is not None:
+      self.sow("intermediates", "attention_weights", probs)
     probs = Dropout(self.dropout)(probs, deterministic=not train)
     out = jnp.einsum("bhqk,bkhd->bqhd", probs, v).reshape(b, t, inner)
     out = Linear(d, name="out")(out)
