@@ -133,7 +133,7 @@ def show_frames(data_dir, view: str | None = None, frame: int = 0, out_png="fram
     ax = fig.add_subplot(panels[1])
     if fr.available("depth", node):
       ax.imshow(fr.sensors[("depth", node)], cmap="gray", vmin=0, vmax=255)
-    ax.set_title("depth (grey of colour map)", fontsize=9)
+    ax.set_title(f"node {node} depth: luma of its colour map (the model input)", fontsize=9)
     ax.axis("off")
     ax = fig.add_subplot(panels[2])
     if fr.available("radar", node):
