@@ -33,7 +33,7 @@ import numpy as np
 from flexloc_jax.eval import kalman, metrics, report
 from flexloc_jax.eval.predict import POSES, jit_eval_step, modality_subsets, predict
 from flexloc_jax.data.subsets import train_view_frames
-from flexloc_jax.eval.runs import EVAL_SPLITS, Run, check_same_variant, load_run, open_eval_split
+from flexloc_jax.eval.runs import CHECKPOINTS, EVAL_SPLITS, Run, check_same_variant, load_run, open_eval_split
 from flexloc_jax.runtime import checkpointing
 from flexloc_jax.runtime.log import log
 
@@ -115,18 +115,22 @@ def _document(runs, run_docs, subset_stats, subset_no_input, subsets, split, spl
 def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str = "test", smooth: bool = False,
              data_root: Optional[str] = None, std_acc: float = kalman.DEFAULT_STD_ACC_CM_S2,
              trajectory_view: Optional[str] = None, batch_size: Optional[int] = None,
-             with_summary: bool = True, pose: str = "true", subsets: bool = True) -> dict:
+             with_summary: bool = True, pose: str = "true", subsets: bool = True, checkpoint: str = "best") -> dict:
   """Evaluates the workdirs (seeds of one variant) on `split`; writes the outputs; returns report.json's dict.
   `pose="rolled"` gives each node the next node's pose (`predict.roll_poses`): how much the model relies on it.
-  `subsets=False` evaluates all modalities only, not also each modality subset (`modality_subsets`)."""
+  `subsets=False` evaluates all modalities only, not also each modality subset (`modality_subsets`).
+  `checkpoint`: each workdir's 'best' (else latest) or 'latest' checkpoint; a workdir still being trained
+  is read consistently (checkpointing.read_model)."""
   if not workdirs:
     raise ValueError("--workdir: give at least one workdir")
   if pose not in POSES:
     raise ValueError(f"--pose={pose}: expected one of {', '.join(POSES)}")
   if split not in EVAL_SPLITS:
     raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(EVAL_SPLITS)}")
+  if checkpoint not in CHECKPOINTS:
+    raise ValueError(f"--checkpoint={checkpoint}: expected one of {', '.join(CHECKPOINTS)}")
   # 1. Runs.
-  runs = [load_run(w) for w in workdirs]
+  runs = [load_run(w, checkpoint) for w in workdirs]
   check_same_variant(runs)
   config = runs[0].config
   out_dir = os.path.abspath(out_dir or os.path.join(runs[0].workdir, "eval"))
@@ -147,9 +151,8 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
     for name, _ in subsets:
       subset_stats[name].append(stats[name])
     val = (run.meta.get("val") or {}).get("mean_dist_cm")
-    checkpoint = "best" if os.path.isdir(os.path.join(run.workdir, "best", str(run.step))) else "latest"
     run_docs.append({"run": run, "frames": frames, "est": est, "label": _run_label(run, runs), "seed": run.seed,
-                     "step": run.step, "checkpoint": checkpoint, "val": val, "stats": stats["all"]})
+                     "step": run.step, "checkpoint": run.checkpoint, "val": val, "stats": stats["all"]})
     log(f"evaluate: {run_docs[-1]['label']}: " + ", ".join(
         f"{e} {s['view_average_cm']:.2f} cm" for e, s in stats["all"].items()))
   doc = _document(runs, run_docs, subset_stats, subset_no_input, subsets, split, split_data, pose, std_acc)

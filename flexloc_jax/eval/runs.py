@@ -8,9 +8,7 @@ import json
 import os
 from typing import Optional, Sequence
 
-import jax
 import ml_collections
-import orbax.checkpoint as ocp
 
 from flexloc_jax import config as config_lib
 from flexloc_jax import models
@@ -21,6 +19,7 @@ from flexloc_jax.validation import validate_config
 
 # Also evaluable: "heldout", the train-split frames a run held out (config.data.train_views / train_fraction).
 EVAL_SPLITS = SPLITS + ("heldout",)
+CHECKPOINTS = ("best", "latest")  # which checkpoint of a workdir is evaluated (best falls back to latest)
 
 
 def _overlay(base: ml_collections.ConfigDict, saved: dict, where: str, path: str) -> None:
@@ -83,35 +82,16 @@ class Run:
   variables: dict
   step: int
   meta: dict
+  checkpoint: str = "best"  # the directory the variables came from: 'best' or 'latest'
 
   @property
   def seed(self) -> int:
     return int(self.config.seed)
 
 
-
-def _check_no_extra_leaves(workdir: str, abstract) -> None:
-  """checkpointing.check_shapes finds leaves the checkpoint lacks; this finds leaves the config lacks."""
-  for kind in ("best", "checkpoints"):
-    directory = os.path.join(workdir, kind)
-    steps = [int(d) for d in os.listdir(directory) if d.isdigit()] if os.path.isdir(directory) else []
-    if not steps:
-      continue
-    item = os.path.join(directory, str(max(steps)), "model")
-    saved = ocp.StandardCheckpointer().metadata(item)
-    saved = getattr(saved, "item_metadata", saved)
-    saved = getattr(saved, "tree", saved)
-    want = {jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(abstract)[0]}
-    for key_path, _ in jax.tree_util.tree_flatten_with_path(saved)[0]:
-      name = jax.tree_util.keystr(key_path)
-      if name not in want:
-        raise ValueError(f"{item}: the checkpoint has {name}, which the config's model lacks; "
-                         f"it does not match {workdir}/config.json")
-    return
-
-
-def load_run(workdir: str) -> Run:
-  """Config, model and restored model variables (best checkpoint, else latest) of one workdir."""
+def load_run(workdir: str, checkpoint: str = "best") -> Run:
+  """Config, model and restored model variables of one workdir: its best checkpoint (else the latest), or with
+  `checkpoint='latest'` the newest. Safe while bin/train writes the workdir (checkpointing.read_model)."""
   workdir = os.path.abspath(workdir)
   config = load_config(workdir)
   try:
@@ -124,9 +104,10 @@ def load_run(workdir: str) -> Run:
              for d in ("best", "checkpoints")):
     raise FileNotFoundError(f"{workdir}: no checkpoint (expected {workdir}/best/<step> or "
                             f"{workdir}/checkpoints/<step>; has bin/train run a validation yet?)")
-  _check_no_extra_leaves(workdir, abstract)
-  variables, meta, step = checkpointing.restore_model(workdir, abstract)
-  return Run(workdir, config, model, variables, int(step), dict(meta or {}))
+  if checkpoint not in CHECKPOINTS:
+    raise ValueError(f"--checkpoint={checkpoint}: expected one of {', '.join(CHECKPOINTS)}")
+  variables, meta, step, kind = checkpointing.read_model(workdir, abstract, which=checkpoint)
+  return Run(workdir, config, model, variables, int(step), dict(meta or {}), kind)
 
 
 _SAME_VARIANT_IGNORED = ("seed", "data.root", "data.cache_dir", "data.simulate_if_missing", "data.sim_seed",

@@ -9,16 +9,32 @@ Items are separate, so evaluation restores the model alone, never the optimizer:
   data   JSON: the training iterator's position (flexloc_jax.data.pipeline.BatchIterator.get_state)
   meta   JSON: step, config (as a dict), validation metrics
 
-Integrity (a process killed at any moment, a disk that flips bytes or loses a file):
+Integrity (a process killed at any moment, a disk that flips bytes, loses a file or fills up):
   - orbax writes each checkpoint into `<step>.orbax-checkpoint-tmp-*` and renames it when complete;
   - after the write, process 0 adds `<step>/MANIFEST.json`: size and sha256 of every file of the step, written
     atomically last. A step without a manifest is incomplete and never counts as the latest or the best;
-  - opening a workdir for training (`Checkpoints`) removes leftover temporary directories and moves
-    manifest-less steps to `<workdir>/quarantine/`; restoring verifies the manifest first, and a step that
+  - older steps are deleted by this module, not by orbax, and only after the new step is sealed: whatever
+    `keep` is (1 included), a kill at any moment leaves the last sealed step on disk. A deleted step is first
+    renamed to a hidden `.deleted-*` name (atomic: readers see the whole step or none), then removed;
+  - opening a workdir for training (`Checkpoints`) removes leftover temporary and `.deleted-*` directories and
+    moves manifest-less steps to `<workdir>/quarantine/`; restoring verifies the manifest first, and a step that
     fails (missing file, wrong size, flipped bytes) is moved to `quarantine/` with a message naming the file,
     and the previous intact step is restored instead (also said on stderr). Nothing is deleted that might
-    hold work: quarantined steps stay on disk.
+    hold work: quarantined steps stay on disk;
+  - a save that fails (a full disk) removes its partial files and raises one CheckpointWriteError line; the
+    last sealed step stays the latest.
   `restore_model` (evaluation) verifies the same way but never moves anything.
+
+Concurrent use of one workdir:
+  - one trainer at a time: `lock_workdir` takes an exclusive flock on `<workdir>/.lock` (the trainer holds it
+    for the whole run; the kernel drops it when the process dies) and a second trainer gets one line naming
+    the holder's pid;
+  - readers (bin/evaluate during training) hold a shared flock on `<workdir>/.read.lock` while they pick,
+    verify and restore a step, and the trainer moves or deletes steps only under the exclusive lock of that
+    file: a reader never sees its step vanish. Deleting old steps does not wait for readers (it is retried
+    at the next save), so training never blocks on an evaluation. A reader whose step vanishes anyway (a
+    writer that ignores the lock, a user's rm) retries with the then newest step and never reports it as a
+    config mismatch.
 
 Devices: arrays are saved as global arrays, whatever mesh or process count holds them (with several
 processes every process calls `save`, orbax writes each shard once and the JSON items from process 0), and
@@ -28,30 +44,80 @@ onto this process's first device. So a run trained on 4 devices can be evaluated
 """
 from __future__ import annotations
 
+import collections
+import contextlib
+import errno
 import hashlib
 import json
 import os
 import re
 import shutil
+import socket
 import sys
 import time
+import uuid
 from typing import Any, Optional
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from flexloc_jax.runtime.fileio import fsync_dir
+from flexloc_jax.runtime.fileio import FileLock, fsync_dir
 
 ITEMS = ("model", "opt", "data", "meta")
 MANIFEST = "MANIFEST.json"
 QUARANTINE = "quarantine"
+LOCK = ".lock"            # the trainer's exclusive lock (lock_workdir)
+READ_LOCK = ".read.lock"  # shared by readers, exclusive around moving or deleting a step
 _STEP_RE = re.compile(r"^\d+$")
 _TMP_RE = re.compile(r"^\d+\.orbax-checkpoint-tmp")
+_DELETED_RE = re.compile(r"^\.deleted-\d+-")
+_READ_ATTEMPTS = 5        # a reader's retries when the step it reads vanishes
 
 
 class CheckpointError(ValueError):
   """A checkpoint that cannot be used (corrupt, incomplete, or not matching the config); one line."""
+
+
+class CheckpointWriteError(OSError):
+  """A checkpoint save that failed (a full disk, an I/O error); one line, the partial files removed."""
+
+
+class WorkdirBusy(OSError):
+  """Another process holds the workdir's training lock; one line naming it."""
+
+
+def lock_workdir(workdir: str) -> FileLock:
+  """Takes the exclusive training lock of `workdir` (flock on `<workdir>/.lock`) and writes this process's pid
+  and host into the lock file; the caller holds the returned lock until it is done (the kernel drops it when
+  the process dies, so a killed trainer never leaves the workdir locked). Raises WorkdirBusy naming the
+  holder when another process holds it."""
+  path = os.path.join(os.path.abspath(workdir), LOCK)
+  lock = FileLock(path)
+  try:
+    held = lock.acquire(blocking=False)
+  except OSError as e:
+    raise OSError(f"workdir {workdir}: cannot open its lock file {path} ({e.strerror or e})") from None
+  if not held:
+    raise WorkdirBusy(f"workdir {workdir}: in use by another training process ({_lock_holder(path)}, lock "
+                      f"{path}); wait for it to finish, stop it, or use another --workdir")
+  os.ftruncate(lock.fd, 0)
+  os.pwrite(lock.fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+  return lock
+
+
+def _lock_holder(path: str) -> str:
+  """'pid N on HOST' as the holder wrote it (re-read briefly: it writes right after taking the lock)."""
+  for _ in range(20):
+    try:
+      with open(path) as fh:
+        text = fh.read().strip()
+    except OSError:
+      text = ""
+    if text.startswith("pid "):
+      return text
+    time.sleep(0.05)
+  return "pid unknown"
 
 
 def _say(msg: str) -> None:
@@ -156,29 +222,82 @@ def restore_targets(tree: Any) -> Any:
   return jax.tree.map(target, tree)
 
 
-def _manager(directory: str, keep: int, create: bool = True) -> ocp.CheckpointManager:
-  return ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=create),
+def _manager(directory: str, create: bool = True) -> ocp.CheckpointManager:
+  # max_to_keep None: orbax never deletes a step (it would delete the previous one before the new one is sealed
+  # by its manifest); Checkpoints._collect does, after the seal.
+  return ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(max_to_keep=None, create=create),
                                item_names=ITEMS)
 
 
-class Checkpoints:
-  """The latest-k and best-1 checkpoint managers of one workdir (the trainer's view: it repairs the workdir).
+def _delete_step(directory: str, step: int) -> None:
+  """Removes `<directory>/<step>`: renamed to a hidden name first (atomic, so a reader listing the directory
+  sees the whole step or none of it; a kill during the removal leaves only the hidden name, which the next
+  Checkpoints open removes)."""
+  hidden = os.path.join(directory, f".deleted-{step}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+  os.rename(os.path.join(directory, str(step)), hidden)
+  fsync_dir(directory)
+  shutil.rmtree(hidden, ignore_errors=True)
 
-  Opening removes partial writes and quarantines incomplete steps (module docstring).
+
+def _remove_partial(path: str, tries: int = 25) -> None:
+  """Removes a failed save's directory. Writes of the failed save still in flight in tensorstore may complete
+  once the removal frees space and recreate files in it, so the removal is repeated until it stays gone."""
+  for _ in range(tries):
+    shutil.rmtree(path, ignore_errors=True)
+    time.sleep(0.2)
+    if not os.path.lexists(path):
+      return
+
+
+def _is_disk_full(e: BaseException) -> bool:
+  """Whether `e` (or what caused it) is ENOSPC; orbax reports tensorstore's as a ValueError's text."""
+  seen = set()
+  while e is not None and id(e) not in seen:
+    seen.add(id(e))
+    if getattr(e, "errno", None) in (errno.ENOSPC, errno.EDQUOT):
+      return True
+    if "No space left on device" in str(e) or "os_error_code='28'" in str(e):
+      return True
+    e = e.__cause__ or e.__context__
+  return False
+
+
+def _short(e: BaseException) -> str:
+  """The first line of `e`, without tensorstore's JSON spec (hundreds of characters)."""
+  return _first_line(e).split(" [tensorstore_spec=")[0][:300]
+
+
+class Checkpoints:
+  """The latest-k and best-1 checkpoint managers of one workdir (the trainer's view: it repairs the workdir,
+  and deletes steps beyond the `keep` newest sealed ones after each save).
+
+  Opening removes partial writes and quarantines incomplete steps (module docstring). The trainer holds the
+  workdir's lock (lock_workdir) around it; this class moves and deletes steps under the readers' lock.
   """
 
   def __init__(self, workdir: str, keep: int = 2):
     self.workdir = os.path.abspath(workdir)
+    self.keep = int(keep)
     self.dirs = {"latest": os.path.join(self.workdir, "checkpoints"), "best": os.path.join(self.workdir, "best")}
+    self._failed = False
+    self._read_lock = os.path.join(self.workdir, READ_LOCK)
     if jax.process_index() == 0:
-      for directory in self.dirs.values():
-        self._repair(directory)
+      os.makedirs(self.workdir, exist_ok=True)
+      with self._exclusive():
+        for directory in self.dirs.values():
+          self._repair(directory)
     _barrier("checkpoints repaired")
-    self.latest = _manager(self.dirs["latest"], keep)
-    self.best = _manager(self.dirs["best"], 1)
+    self.latest = _manager(self.dirs["latest"])
+    self.best = _manager(self.dirs["best"])
+
+  @contextlib.contextmanager
+  def _exclusive(self):
+    """The readers' lock, exclusive (waits for readers to finish their restore): held to move or delete steps."""
+    with FileLock(self._read_lock):
+      yield
 
   def _repair(self, directory: str) -> None:
-    """Removes orbax temporary directories and quarantines manifest-less steps (process 0)."""
+    """Removes orbax temporary and `.deleted-*` directories and quarantines manifest-less steps (process 0)."""
     try:
       names = sorted(os.listdir(directory))
     except FileNotFoundError:
@@ -187,6 +306,8 @@ class Checkpoints:
       if _TMP_RE.match(name):
         shutil.rmtree(os.path.join(directory, name), ignore_errors=True)
         _say(f"checkpoint: removed {directory}/{name}, a partial write of a killed process")
+      elif _DELETED_RE.match(name):
+        shutil.rmtree(os.path.join(directory, name), ignore_errors=True)  # a deletion the process did not finish
     for step in _steps_on_disk(directory):
       if not has_manifest(os.path.join(directory, str(step))):
         dest = quarantine(self.workdir, directory, step, "incomplete")
@@ -209,21 +330,74 @@ class Checkpoints:
     # older checkpoint; set it aside so orbax neither refuses the step nor keeps the stale one as newest.
     stale = [s for s in _steps_on_disk(directory) if s >= step]
     if stale and jax.process_index() == 0:
-      for s in stale:
-        dest = quarantine(self.workdir, directory, s, "superseded")
-        _say(f"checkpoint: {directory}/{s} is being rewritten by the resumed run; the old one moved to {dest}")
+      with self._exclusive():
+        for s in stale:
+          dest = quarantine(self.workdir, directory, s, "superseded")
+          _say(f"checkpoint: {directory}/{s} is being rewritten by the resumed run; the old one moved to {dest}")
     if stale:
       _barrier(f"superseded {which} {step}")
       mngr.reload()
-    mngr.save(step, args=self._args(model, opt, data, meta), force=True)  # orbax writes in the background
-    mngr.wait_until_finished()
-    if jax.process_index() == 0:
-      write_manifest(os.path.join(directory, str(step)))
+    try:
+      mngr.save(step, args=self._args(model, opt, data, meta), force=True)  # orbax writes in the background
+      mngr.wait_until_finished()
+      if jax.process_index() == 0:
+        write_manifest(os.path.join(directory, str(step)))
+    except Exception as e:  # noqa: BLE001  (orbax raises ValueError/RuntimeError for tensorstore's I/O errors)
+      raise self._save_failed(which, step, e) from None
     _barrier(f"manifest {which} {step}")
+
+  def _save_failed(self, which: str, step: int, e: BaseException) -> CheckpointWriteError:
+    """Removes what the failed save of `step` wrote (its temporary directory, or the step without a manifest:
+    this process knows it is partial) and returns the one-line error."""
+    self._failed = True
+    directory = self.dirs[which]
+    if jax.process_index() == 0:
+      try:
+        names = os.listdir(directory)
+      except OSError:
+        names = []
+      for name in names:  # (a step sealed before the failure, in the manifest's own fsync, is kept)
+        if name.startswith(f"{step}.orbax-checkpoint-tmp") or (
+            name == str(step) and not has_manifest(os.path.join(directory, name))):
+          _remove_partial(os.path.join(directory, name))
+    kept = intact_steps(self.dirs["latest"])
+    kept = f"the last sealed checkpoint (step {kept[0]}) is kept" if kept else "no checkpoint was sealed yet"
+    where = f"{os.path.basename(directory)}/{step}"
+    if _is_disk_full(e):
+      err = CheckpointWriteError(f"workdir {self.workdir}: no space left on device while writing checkpoint "
+                                 f"{where}; its partial files were removed and {kept}; free space, then rerun "
+                                 "the same command to resume")
+      err.errno = errno.ENOSPC
+    else:
+      err = CheckpointWriteError(f"workdir {self.workdir}: writing checkpoint {where} failed ({_short(e)}); its "
+                                 f"partial files were removed and {kept}; rerun the same command to resume")
+    return err
+
+  def _collect(self) -> None:
+    """Deletes the sealed steps beyond the newest `keep` of latest/ and the newest one of best/. Called after a
+    save has sealed its steps, so the last sealed step survives a kill at any moment whatever `keep` is. Only
+    when no reader holds the readers' lock (not waiting: what is left is deleted after a later save)."""
+    deleted = []
+    if jax.process_index() == 0:
+      victims = [(which, s) for which, keep in (("latest", self.keep), ("best", 1))
+                 for s in intact_steps(self.dirs[which])[max(keep, 1):]]
+      lock = FileLock(self._read_lock)
+      if victims and lock.acquire(blocking=False):
+        try:
+          for which, s in victims:
+            _delete_step(self.dirs[which], s)
+            deleted.append(which)
+        finally:
+          lock.release()
+    _barrier("collected")
+    for which in ("latest", "best"):
+      if which in deleted or jax.process_count() > 1:
+        self._mngr(which).reload()
 
   def save(self, step: int, model, opt, data: dict, meta: dict, *, best: bool = False) -> None:
     """Saves the latest checkpoint at `step` (and the best one when `best`); blocks until written and sealed
-    by its manifest."""
+    by its manifest, then deletes the steps beyond the kept ones. CheckpointWriteError (one line) when a
+    write fails."""
     if jax.process_count() == 1:
       # One process holds every array whole: one bulk device-to-host copy. Orbax's own per-array, per-replica
       # transfer traces and dispatches a slice per leaf (~3 s per save of the tiny model, most of a short run).
@@ -231,8 +405,13 @@ class Checkpoints:
     self._save_one("latest", step, model, opt, data, meta)
     if best:
       self._save_one("best", step, model, opt, data, meta)
+    self._collect()
 
   def wait(self) -> None:
+    """Waits for background writes (none after `save` returns); after a failed save, a no-op (the failure was
+    raised already)."""
+    if self._failed:
+      return
     self.latest.wait_until_finished()
     self.best.wait_until_finished()
 
@@ -265,7 +444,8 @@ class Checkpoints:
       if problem is not None:
         problems.append(f"step {s}: {problem}")
         if jax.process_index() == 0:
-          dest = quarantine(self.workdir, directory, s, "corrupt")
+          with self._exclusive():
+            dest = quarantine(self.workdir, directory, s, "corrupt")
           older = [c for c in candidates if c < s]
           _say(f"checkpoint: {step_dir} is corrupt ({problem}); moved to {dest}; "
                + (f"falling back to step {older[0]}" if older else "no older checkpoint to fall back to"))
@@ -277,6 +457,7 @@ class Checkpoints:
           and self.best_step() != s):
         _say(f"checkpoint: step {s} was the best but its best/ copy was not written (interrupted); writing it")
         self._save_one("best", s, model, opt, data, meta)
+        self._collect()
       return model, opt, data, meta
     _barrier(f"no intact {which}")
     mngr.reload()
@@ -308,38 +489,89 @@ def _restore_step(mngr, step_dir: str, step: int, abstract_model, abstract_opt=N
   try:
     out = mngr.restore(step, args=ocp.args.Composite(**items))
   except Exception as e:  # Verified bytes that do not restore: the state layout differs from the config's.
+    if not has_manifest(step_dir):
+      raise _Vanished(step_dir) from None
     raise CheckpointError(f"{step_dir}: intact but does not restore into this config's state ({_first_line(e)}); "
                           "was the config (optimizer, clipping, model) changed since it was written?") from None
   return out["model"], out.get("opt"), out.get("data"), out["meta"]
 
 
 def check_shapes(item_dir: str, abstract) -> None:
-  """Raises ValueError naming the first leaf whose saved shape (or presence) differs from `abstract`."""
-  saved = ocp.StandardCheckpointer().metadata(item_dir)
+  """Raises ValueError naming the first leaf the checkpoint has and `abstract` lacks, or the first leaf of
+  `abstract` whose saved shape (or presence) differs."""
+  try:
+    saved = ocp.StandardCheckpointer().metadata(item_dir)
+  except Exception:  # noqa: BLE001  (orbax: FileNotFoundError, ValueError)
+    if not has_manifest(os.path.dirname(item_dir)):
+      raise _Vanished(os.path.dirname(item_dir)) from None
+    raise
   saved = getattr(saved, "item_metadata", saved)
   saved = getattr(saved, "tree", saved)
   have = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(saved)[0]}
-  for key_path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]:
-    name = jax.tree_util.keystr(key_path)
-    got = have.get(name)
-    if got is None:
-      raise ValueError(f"{item_dir}: checkpoint lacks {name}; it does not match the config")
-    if tuple(got.shape) != tuple(leaf.shape):
-      raise ValueError(f"{item_dir}: {name} has shape {tuple(got.shape)} in the checkpoint but "
-                       f"{tuple(leaf.shape)} in the config")
+  want = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+  extra = [name for name in have if name not in want]
+  missing = [name for name in want if name not in have]
+  shapes = [(name, tuple(have[name].shape), tuple(leaf.shape)) for name, leaf in want.items()
+            if name in have and tuple(have[name].shape) != tuple(leaf.shape)]
+  if (extra or missing or shapes) and not has_manifest(os.path.dirname(item_dir)):
+    raise _Vanished(os.path.dirname(item_dir))  # orbax reads a deleted step's metadata as empty: not a mismatch
+  if extra:
+    raise ValueError(f"{item_dir}: the checkpoint has {extra[0]}, which the config's model lacks; it does not "
+                     "match the config")
+  if missing:
+    raise ValueError(f"{item_dir}: checkpoint lacks {missing[0]}; it does not match the config")
+  if shapes:
+    name, got, expected = shapes[0]
+    raise ValueError(f"{item_dir}: {name} has shape {got} in the checkpoint but {expected} in the config")
 
 
-def restore_model(workdir: str, abstract_model: Any, *, which: str = "best") -> tuple[Any, dict, int]:
-  """Restores only the model variables ({'params', 'batch_stats'}) and the metadata of a workdir.
+class _Vanished(CheckpointError):
+  """The step being read lost its manifest (deleted or moved by another process): read_model reads the newest
+  one again. Raised anywhere else, it is one line like any CheckpointError."""
 
-  Never reads the optimizer state and never changes the workdir (a training may still be writing it).
-  `abstract_model` (e.g. `jax.eval_shape` of the init) fixes the structure (and, where its leaves carry one,
-  the sharding to restore into: restore_targets); a checkpoint that does not match the config raises
-  ValueError naming the leaf. `which='best'` falls back to the latest checkpoint when no best one exists.
-  Steps without a manifest are skipped; a step that fails its manifest is skipped with a message on stderr
-  and the next older one is used. Returns (variables, meta, step).
+  def __str__(self) -> str:
+    return f"{self.args[0]}: vanished while being read (deleted or moved by another process)"
+
+
+Restored = collections.namedtuple("Restored", "variables meta step kind")  # kind: 'best' or 'latest'
+
+
+def read_model(workdir: str, abstract_model: Any, *, which: str = "best") -> Restored:
+  """Restores only the model variables ({'params', 'batch_stats'}) and the metadata of a workdir: Restored
+  (variables, meta, step, kind), kind the directory read ('best' or 'latest').
+
+  Never reads the optimizer state and never moves or deletes anything (a training may still be writing the
+  workdir); it creates the empty `<workdir>/.read.lock` where it may. It holds that lock shared while it picks,
+  verifies and restores a step, so the trainer does not delete the step under it; a step that vanishes anyway
+  is retried with the then newest step. `abstract_model` (e.g. `jax.eval_shape` of the init) fixes the
+  structure (and, where its leaves carry one, the sharding to restore into: restore_targets); a checkpoint
+  that does not match the config raises ValueError naming the leaf. `which='best'` falls back to the latest
+  checkpoint when no best one exists. Steps without a manifest are skipped; a step that fails its manifest is
+  skipped with a message on stderr and the next older one is used.
   """
+  if which not in ("best", "latest"):
+    raise ValueError(f"which: expected 'best' or 'latest', got {which!r}")
   root = os.path.abspath(workdir)
+  lock = FileLock(os.path.join(root, READ_LOCK), shared=True)
+  try:
+    lock.acquire()
+  except OSError:
+    pass  # No lock file and no right to create one (a read-only workdir): no trainer deletes there either.
+  try:
+    vanished = []
+    for _ in range(_READ_ATTEMPTS):
+      try:
+        return _read_newest(root, abstract_model, which)
+      except _Vanished as e:
+        vanished.append(e.args[0])
+    raise CheckpointError(f"{root}: checkpoints vanished while being read ({', '.join(vanished)}); is another "
+                          "process deleting them without the workdir's read lock?")
+  finally:
+    lock.release()
+
+
+def _read_newest(root: str, abstract_model: Any, which: str) -> Restored:
+  """One pass of read_model over the intact steps, newest first; _Vanished when the step read disappears."""
   kinds = ("best", "latest") if which == "best" else (which,)
   problems = []
   for kind in kinds:
@@ -350,16 +582,24 @@ def restore_model(workdir: str, abstract_model: Any, *, which: str = "best") -> 
       step_dir = os.path.join(directory, str(step))
       problem = verify(step_dir)
       if problem is not None:
+        if not has_manifest(step_dir):
+          raise _Vanished(step_dir)
         problems.append(f"{step_dir}: {problem}")
         _say(f"checkpoint: {step_dir} is corrupt ({problem}); skipping it, trying the next older checkpoint")
         continue
-      mngr = _manager(directory, 1, create=False)
+      mngr = _manager(directory, create=False)
       try:
         model, _, _, meta = _restore_step(mngr, step_dir, step, abstract_model)
-        return model, meta, step
+        return Restored(model, meta, step, kind)
       finally:
         mngr.close()
   if problems:
     raise CheckpointError(f"{root}: no intact checkpoint ({'; '.join(problems)})")
   raise FileNotFoundError(f"{root}: no checkpoint (expected {root}/best/<step> or {root}/checkpoints/<step> "
                           f"with a {MANIFEST})")
+
+
+def restore_model(workdir: str, abstract_model: Any, *, which: str = "best") -> tuple[Any, dict, int]:
+  """(variables, meta, step) of `read_model` (which see)."""
+  variables, meta, step, _ = read_model(workdir, abstract_model, which=which)
+  return variables, meta, step

@@ -1,7 +1,8 @@
 """Training: `bin/train --config=configs/NAME.py[:SIZE] --workdir=DIR` calls `train_and_evaluate(config, workdir)`.
 
 Stages, each a function below:
-  0. preflight: the config, the mesh, the workdir and its free space checked before any compute;
+  0. preflight: the config, the mesh, the workdir (locked: one trainer at a time) and its free space checked
+     before any compute;
   1. data: resolve `config.data.root` (simulate the default synthetic dataset when absent), open the cached
      train/val/test splits;
   2. model: the one setup chain (train/setup.py); when the workdir has no checkpoint, ImageNet ResNet weights
@@ -19,6 +20,7 @@ checkpoints collectively. With one device this is the plain single-device progra
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -54,8 +56,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   current step and raises `interrupt.Interrupted` (bin/train: exit 0); before the loop it raises at once
   (nothing new to save); a second signal ends the process at once.
   """
-  with interrupt.StopOnSignal() as stop:
-    workdir, mesh = _preflight(config, workdir)
+  with interrupt.StopOnSignal() as stop, contextlib.ExitStack() as held:
+    workdir, mesh = _preflight(config, workdir, held)
     splits = _open_data(config)
     ckpts = checkpointing.Checkpoints(workdir, keep=config.train.keep_checkpoints)
     run = _model(config, workdir, splits["train"], mesh, fresh=ckpts.latest_step() is None)
@@ -69,12 +71,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
 # ------------------------------------------------------------------------------------------ 0. preflight
 
 
-def _preflight(config, workdir: str):
+def _preflight(config, workdir: str, held: contextlib.ExitStack):
+  """Config, mesh, workdir, lock and free space, in that order, before anything is written but the workdir
+  itself; process 0 takes the workdir's lock (released by `held`, or when the process dies) and writes
+  config.json last."""
   validate_config(config)
   preflight.check_data_root(config)
   mesh = sharding.make_mesh(config)  # Unknown mesh axis, batch not divisible by the devices: fail here.
   workdir = os.path.abspath(workdir)
   preflight.check_workdir(workdir)
+  if sharding.is_primary():  # A second trainer on this workdir: refused here, naming the holder.
+    held.callback(checkpointing.lock_workdir(workdir).release)
   preflight.check_free_space(workdir, config, config.train.keep_checkpoints)  # A full disk: before data/compute.
   if sharding.is_primary():
     with open(os.path.join(workdir, "config.json"), "w") as fh:

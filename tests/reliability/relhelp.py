@@ -122,7 +122,7 @@ def abstract_targets(cfg):
 def latest_state(workdir: str, cfg):
   """(model variables, opt, data position, meta) of the workdir's latest checkpoint, read-only."""
   init, opt = abstract_targets(cfg)
-  mngr = checkpointing._manager(os.path.join(workdir, "checkpoints"), 1, create=False)
+  mngr = checkpointing._manager(os.path.join(workdir, "checkpoints"), create=False)
   try:
     step = checkpointing.intact_steps(os.path.join(workdir, "checkpoints"))[0]
     assert checkpointing.verify(os.path.join(workdir, "checkpoints", str(step))) is None
