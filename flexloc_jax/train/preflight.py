@@ -1,7 +1,9 @@
 """Checks before any compute, each failing with one line: the workdir can be written, its filesystem can hold
-the checkpoints the run will keep, and the data root exists (or will be simulated)."""
+the checkpoints the run will keep, a resumed run keeps the model, data and seed of its checkpoints, and the
+data root exists (or will be simulated)."""
 from __future__ import annotations
 
+import json
 import os
 
 import jax
@@ -9,6 +11,7 @@ import numpy as np
 
 from flexloc_jax import models
 from flexloc_jax.data import SPLITS
+from flexloc_jax.runtime import checkpointing
 
 
 def check_workdir(workdir: str) -> None:
@@ -66,3 +69,59 @@ def check_data_root(config) -> None:
       raise FileNotFoundError(f"config.data.root: {root} " + (
           f"lacks split directories {missing} (expected train/ val/ test/)" if os.path.isdir(root) else
           "does not exist and data.simulate_if_missing is False"))
+
+
+# What a resumed run may change in its workdir's config (check_resume_config). Everything else is refused: the
+# model (the checkpoint's parameter shapes, and what they mean), the data (which frames, how preprocessed, the
+# iterator position), the seed (init, dropout and data order), the size, the batch size (the iterator position
+# and the meaning of a step), the loss and modality dropout, gradient clipping and CLN's learning-rate scale
+# (both change the optimizer state's structure). Keys added to the config later are refused until listed here.
+RESUME_SAFE_KEYS = (
+    "train.num_steps",          # the training length: train further, or stop sooner
+    "train.learning_rate",      # Adam's state does not depend on it
+    "train.log_every", "train.eval_every", "train.keep_checkpoints",  # when to log, validate and keep
+    "train.eval_batch_size",    # validation batching: the same metrics
+    "train.max_grad_norm",      # only the threshold of the exploding-gradient stop
+    "data.cache_dir",           # where the preprocessed cache lives; its content is keyed by what it holds
+    "data.simulate_if_missing",  # only used while the data root is absent
+    "model.imagenet_weights",   # read only by a run that starts without a checkpoint
+    "model.cnn_conv", "model.resnet_conv",  # another convolution implementation of the same parameters
+)
+RESUME_SAFE_SECTIONS = ("sharding", "pretrain")  # devices and layout; pretraining runs only before step 0
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, dict):
+      out.update(_flat(v, f"{prefix}{k}."))
+    else:
+      out[f"{prefix}{k}"] = v
+  return out
+
+
+def _resume_safe(key: str) -> bool:
+  return key in RESUME_SAFE_KEYS or key.split(".")[0] in RESUME_SAFE_SECTIONS
+
+
+def check_resume_config(config, workdir: str) -> list:
+  """Compares `config` with the workdir's config.json before anything is written: [(key, stored, new)] of the
+  changes a resumed run may make (RESUME_SAFE_KEYS, RESUME_SAFE_SECTIONS), for the caller to log. A change of
+  any other key (the model, the data, the seed) raises ValueError listing the changed keys, and config.json is
+  left as it is. A workdir without config.json or without a sealed checkpoint has nothing to resume: [].
+  """
+  from flexloc_jax.eval.runs import load_config  # the stored config over its variant's current defaults
+  path = os.path.join(workdir, "config.json")
+  sealed = any(checkpointing.intact_steps(os.path.join(workdir, d)) for d in ("checkpoints", "best"))
+  if not (os.path.isfile(path) and sealed):
+    return []
+  stored = _flat(json.loads(json.dumps(load_config(workdir).to_dict(), default=str)))
+  new = _flat(json.loads(json.dumps(config.to_dict(), default=str)))
+  changed = [(k, stored.get(k), new.get(k)) for k in sorted(set(stored) | set(new)) if stored.get(k) != new.get(k)]
+  refused = [c for c in changed if not _resume_safe(c[0])]
+  if refused:
+    listed = ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in refused)
+    raise ValueError(f"{path}: refusing to resume with a changed {listed} (the checkpoints were trained with the "
+                     "stored values; a resumed run may change only the training length, learning rate, logging, "
+                     "checkpoint, device and pretraining settings); use another --workdir, or the stored values")
+  return changed

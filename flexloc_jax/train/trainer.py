@@ -1,7 +1,8 @@
 """Training: `bin/train --config=configs/NAME.py[:SIZE] --workdir=DIR` calls `train_and_evaluate(config, workdir)`.
 
 Stages, each a function below:
-  0. preflight: the config, the mesh, the workdir (locked: one trainer at a time) and its free space checked
+  0. preflight: the config, the mesh, the workdir (locked: one trainer at a time), a resumed run's config
+     against the stored one (only RESUME_SAFE_KEYS may change: train/preflight.py) and the free space, checked
      before any compute;
   1. data: resolve `config.data.root` (simulate the default synthetic dataset when absent), open the cached
      train/val/test splits;
@@ -40,6 +41,7 @@ from flexloc_jax.eval import evaluate, metrics
 from flexloc_jax.eval.predict import predict
 from flexloc_jax.models import weights
 from flexloc_jax.runtime import checkpointing, interrupt, sharding
+from flexloc_jax.runtime.fileio import write_text_atomic
 from flexloc_jax.runtime.log import MetricWriter, fmt_eta, log
 from flexloc_jax.sim import simulate
 from flexloc_jax.train import preflight, setup
@@ -72,9 +74,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
 
 
 def _preflight(config, workdir: str, held: contextlib.ExitStack):
-  """Config, mesh, workdir, lock and free space, in that order, before anything is written but the workdir
-  itself; process 0 takes the workdir's lock (released by `held`, or when the process dies) and writes
-  config.json last."""
+  """Config, mesh, workdir, lock, resume config and free space, in that order, before anything is written
+  but the workdir itself; process 0 takes the workdir's lock (released by `held`, or when the process dies)
+  and writes config.json last."""
   validate_config(config)
   preflight.check_data_root(config)
   mesh = sharding.make_mesh(config)  # Unknown mesh axis, batch not divisible by the devices: fail here.
@@ -82,10 +84,13 @@ def _preflight(config, workdir: str, held: contextlib.ExitStack):
   preflight.check_workdir(workdir)
   if sharding.is_primary():  # A second trainer on this workdir: refused here, naming the holder.
     held.callback(checkpointing.lock_workdir(workdir).release)
+  changes = preflight.check_resume_config(config, workdir)  # A changed model/data/seed: refused, nothing written.
+  if changes:
+    log("resume: config changed since the run's config.json (allowed on resume): " +
+        ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in changes))
   preflight.check_free_space(workdir, config, config.train.keep_checkpoints)  # A full disk: before data/compute.
   if sharding.is_primary():
-    with open(os.path.join(workdir, "config.json"), "w") as fh:
-      fh.write(config.to_json(indent=2))
+    write_text_atomic(os.path.join(workdir, "config.json"), config.to_json(indent=2))
   return workdir, mesh
 
 
