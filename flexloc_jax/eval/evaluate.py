@@ -115,12 +115,14 @@ def _document(runs, run_docs, subset_stats, subset_no_input, subsets, split, spl
 def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str = "test", smooth: bool = False,
              data_root: Optional[str] = None, std_acc: float = kalman.DEFAULT_STD_ACC_CM_S2,
              trajectory_view: Optional[str] = None, batch_size: Optional[int] = None,
-             with_summary: bool = True, pose: str = "true", subsets: bool = True, checkpoint: str = "best") -> dict:
+             with_summary: bool = True, pose: str = "true", subsets: bool = True, checkpoint: str = "best",
+             cache_dir: Optional[str] = None) -> dict:
   """Evaluates the workdirs (seeds of one variant) on `split`; writes the outputs; returns report.json's dict.
   `pose="rolled"` gives each node the next node's pose (`predict.roll_poses`): how much the model relies on it.
   `subsets=False` evaluates all modalities only, not also each modality subset (`modality_subsets`).
   `checkpoint`: each workdir's 'best' (else latest) or 'latest' checkpoint; a workdir still being trained
-  is read consistently (checkpointing.read_model)."""
+  is read consistently (checkpointing.read_model). `cache_dir`: where the split's preprocessing cache is
+  (default the run's data.cache_dir, else `<data root>/.cache`)."""
   if not workdirs:
     raise ValueError("--workdir: give at least one workdir")
   if pose not in POSES:
@@ -129,18 +131,21 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
     raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(EVAL_SPLITS)}")
   if checkpoint not in CHECKPOINTS:
     raise ValueError(f"--checkpoint={checkpoint}: expected one of {', '.join(CHECKPOINTS)}")
+  if batch_size is not None and (isinstance(batch_size, bool) or int(batch_size) != batch_size or batch_size < 1):
+    raise ValueError(f"--batch_size: expected an integer >= 1 (or no flag: config.train.eval_batch_size), "
+                     f"got {batch_size}")
   # 1. Runs.
   runs = [load_run(w, checkpoint) for w in workdirs]
   check_same_variant(runs)
   config = runs[0].config
   out_dir = os.path.abspath(out_dir or os.path.join(runs[0].workdir, "eval"))
-  split_data = open_eval_split(config, split, data_root)
+  split_data = open_eval_split(config, split, data_root, cache_dir)
   view_names = split_data.view_names
   if trajectory_view is not None and trajectory_view not in view_names:
     raise ValueError(f"--trajectory_view={trajectory_view}: not a view of {split} ({', '.join(view_names)})")
   all_subsets = modality_subsets(tuple(config.data.modalities))
   subsets = all_subsets if subsets else all_subsets[:1]
-  bs = int(batch_size or config.train.eval_batch_size)
+  bs = int(config.train.eval_batch_size if batch_size is None else batch_size)
 
   # 2-4. Predictions, estimators, metrics.
   run_docs, subset_stats, subset_no_input = [], {name: [] for name, _ in subsets}, {}
@@ -156,7 +161,7 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
     log(f"evaluate: {run_docs[-1]['label']}: " + ", ".join(
         f"{e} {s['view_average_cm']:.2f} cm" for e, s in stats["all"].items()))
   doc = _document(runs, run_docs, subset_stats, subset_no_input, subsets, split, split_data, pose, std_acc)
-  doc["constant"] = constant_baseline(config, data_root, run_docs[0]["frames"], view_names)
+  doc["constant"] = constant_baseline(config, data_root, run_docs[0]["frames"], view_names, cache_dir)
   doc["definitions"]["constant"] = ("the best constant fitted on train: every frame predicted at the mean (x, z) "
                                     "of the frames the first run trained on, with their covariance")
   doc["definitions"]["r2"] = metrics.R2_DEFINITION
@@ -175,10 +180,11 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   return doc
 
 
-def constant_baseline(config, data_root: Optional[str], frames: dict, view_names) -> dict:
+def constant_baseline(config, data_root: Optional[str], frames: dict, view_names,
+                      cache_dir: Optional[str] = None) -> dict:
   """metrics.aggregate of the constant prediction (metrics.constant_prediction, fitted on the frames the run
   trained on) on `frames`: the row every error table is read against."""
-  train = open_eval_split(config, "train", data_root)
+  train = open_eval_split(config, "train", data_root, cache_dir)
   trained = train_view_frames(config, train)[0]
   target = np.asarray(train.arrays["target"][:])[trained]
   mean, cov = metrics.constant_prediction(target, len(frames["target"]))

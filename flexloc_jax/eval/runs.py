@@ -12,9 +12,10 @@ import ml_collections
 
 from flexloc_jax import config as config_lib
 from flexloc_jax import models
-from flexloc_jax.data import SPLITS, pipeline
+from flexloc_jax.data import SPLITS
 from flexloc_jax.data.subsets import SubsetSplit, train_view_frames
 from flexloc_jax.runtime import checkpointing
+from flexloc_jax.train import preflight
 from flexloc_jax.validation import validate_config
 
 # Also evaluable: "heldout", the train-split frames a run held out (config.data.train_views / train_fraction).
@@ -138,13 +139,14 @@ def check_same_variant(runs: Sequence[Run]) -> None:
 
 
 
-def open_eval_split(config, split: str, data_root: Optional[str] = None):
-  """The cached split `split` of the run's dataset (never simulated here)."""
+def open_eval_split(config, split: str, data_root: Optional[str] = None, cache_dir: Optional[str] = None):
+  """The cached split `split` of the run's dataset (never simulated here); its preprocessing cache in
+  `cache_dir`, default the run's data.cache_dir (else `<data root>/.cache`)."""
   if split not in EVAL_SPLITS:
     raise ValueError(f"--split={split}: unknown split; expected one of {', '.join(EVAL_SPLITS)}")
   root = os.path.abspath(data_root or config.data.root)
   if split == "heldout":  # The frames of the trained views after config.data.train_fraction (never trained on).
-    full = open_eval_split(config, "train", data_root)
+    full = open_eval_split(config, "train", data_root, cache_dir)
     rows = train_view_frames(config, full)[1]
     if not len(rows):
       raise ValueError("--split=heldout: the run holds out no frames (config.data.train_fraction is 1)")
@@ -153,5 +155,5 @@ def open_eval_split(config, split: str, data_root: Optional[str] = None):
   if not os.path.isdir(split_dir):
     raise FileNotFoundError(f"{split_dir}: split directory missing (data root from "
                             f"{'--data_root' if data_root else 'config.data.root'})")
-  return pipeline.open_split(split_dir, config.data, config.data.cache_dir or None)
+  return preflight.open_split(split_dir, config.data, "--cache_dir", cache_dir or config.data.cache_dir or None)
 

@@ -20,10 +20,13 @@ USER_ERRORS = (ValueError, OSError, FloatingPointError)  # OSError covers missin
 
 def _guard(main):
   def wrapped(argv):
-    # Orbax logs every checkpoint operation (INFO/WARNING); our own progress goes to stderr directly.
+    # Orbax logs every checkpoint operation (INFO/WARNING), and a failed write as a traceback per background
+    # thread (ERROR); our own progress goes to stderr directly, and runtime/checkpointing.py turns every orbax
+    # failure into the one line below, so absl's log is silenced unless FLEXLOC_DEBUG is set.
     from absl import logging as absl_logging
     if not os.environ.get("FLEXLOC_DEBUG"):
-      absl_logging.set_verbosity(absl_logging.ERROR)
+      absl_logging.set_verbosity(absl_logging.FATAL)
+      sys.unraisablehook = _without_closed_loop(sys.unraisablehook)
     try:
       return main(argv)
     except interrupt.Interrupted as e:  # SIGTERM/SIGINT: a clean, requested stop (what was saved is said).
@@ -36,6 +39,17 @@ def _guard(main):
       print(f"error: {msg}", file=sys.stderr)
       sys.exit(1)
   return wrapped
+
+
+def _without_closed_loop(previous):
+  """`previous` (sys.unraisablehook), but silent on RuntimeError('Event loop is closed'): after a failed orbax
+  write (a full disk) tensorstore completes the writes still in flight into the event loop orbax already
+  closed, and reports each callback's error as unraisable; the failure itself is the one `error:` line."""
+  def hook(unraisable):
+    if isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed":
+      return
+    previous(unraisable)
+  return hook
 
 
 def _parse_flags(argv):

@@ -9,6 +9,8 @@ import time
 import jax
 import numpy as np
 
+from flexloc_jax.runtime.fileio import path_error
+
 
 def log(msg: str) -> None:
   """A progress line on stderr, from process 0 only."""
@@ -44,8 +46,11 @@ class MetricWriter:
       return
     row = {"step": int(step), "kind": kind, "time": time.time(),
            **{k: (float(v) if np.ndim(v) == 0 else v) for k, v in metrics.items()}}
-    with open(self.path, "a") as fh:
-      fh.write(json.dumps(row) + "\n")
+    try:
+      with open(self.path, "a") as fh:
+        fh.write(json.dumps(row) + "\n")
+    except OSError as e:  # a full disk: one line naming the file
+      raise path_error(e, self.path, "cannot append a metrics row") from None
     if self.tb is not None:
       for k, v in metrics.items():
         if np.ndim(v) == 0:

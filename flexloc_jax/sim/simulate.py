@@ -54,6 +54,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -567,6 +568,26 @@ class _Progress:
 
 
 # ----------------------------------------------------------------------------------------- the dataset
+def _remove_stale_tmp(parent: str, name: str) -> None:
+  """Removes `<parent>/.<name>.tmp-<pid>-<id>` build directories of processes that no longer run (a simulation
+  killed before it could remove its own); a live process's (this host's) is left alone."""
+  pattern = re.compile(rf"^\.{re.escape(name)}\.tmp-(\d+)-[0-9a-f]{{8}}$")
+  try:
+    names = os.listdir(parent)
+  except OSError:
+    return
+  for entry in names:
+    m = pattern.match(entry)
+    if not m or int(m.group(1)) == os.getpid():
+      continue
+    try:
+      os.kill(int(m.group(1)), 0)
+    except ProcessLookupError:
+      shutil.rmtree(os.path.join(parent, entry), ignore_errors=True)
+    except PermissionError:
+      pass  # another user's live process
+
+
 def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool = True,
                      workers: int | None = None, placement: str = DEFAULT_PLACEMENT) -> dict:
   """Simulates a whole dataset into `out_dir` (train/ val/ test/ + views.json); returns a summary dict.
@@ -578,6 +599,7 @@ def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool
   t_start = time.monotonic()
   p = get_preset(preset)
   out_dir = os.path.abspath(os.fspath(out_dir))
+  _remove_stale_tmp(*os.path.split(out_dir))  # a killed earlier run's, also when this one is refused below
   if os.path.lexists(out_dir):
     raise FileExistsError(f"{out_dir}: already exists; refusing to overwrite it (remove it or choose another --out)")
   views = sample_views(preset, seed, placement)

@@ -1,8 +1,9 @@
 """Checks before any compute, each failing with one line: the workdir can be written, its filesystem can hold
-the checkpoints the run will keep, a resumed run keeps the model, data and seed of its checkpoints, and the
-data root exists (or will be simulated)."""
+the checkpoints the run will keep, a resumed run keeps the model, data and seed of its checkpoints, the data
+root exists (or will be simulated), and a preprocessing cache that must be built has a writable place."""
 from __future__ import annotations
 
+import errno
 import json
 import os
 
@@ -10,7 +11,7 @@ import jax
 import numpy as np
 
 from flexloc_jax import models
-from flexloc_jax.data import SPLITS
+from flexloc_jax.data import SPLITS, pipeline
 from flexloc_jax.runtime import checkpointing
 
 
@@ -125,3 +126,31 @@ def check_resume_config(config, workdir: str) -> list:
                      "stored values; a resumed run may change only the training length, learning rate, logging, "
                      "checkpoint, device and pretraining settings); use another --workdir, or the stored values")
   return changed
+
+
+def check_cache_dir(cache_root: str, split_dir: str, hint: str) -> None:
+  """Fails before any data is read when the preprocessing cache root `cache_root` does not exist and cannot be
+  created (a read-only data root without a cache): one line saying to set `hint` (the option naming the cache
+  directory in the caller's command)."""
+  parent = cache_root
+  while not os.path.exists(parent):
+    parent = os.path.dirname(parent)
+  if not os.path.isdir(cache_root) and not os.access(parent, os.W_OK):
+    raise OSError(f"{split_dir}: no preprocessing cache yet, and {cache_root} cannot be created ({parent} is "
+                  f"read-only); set {hint} to a writable directory")
+
+
+def open_split(split_dir: str, data_config, hint: str, cache_root=None):
+  """`pipeline.open_split`, but a cache that must be built where it cannot be written (a read-only data root
+  without a cache, or with a stale one) is one line saying to set `hint`, before anything is read or built
+  (check_cache_dir; the build's own refusal is reworded the same way)."""
+  root = os.path.abspath(cache_root) if cache_root else pipeline.default_cache_root(split_dir, data_config)
+  check_cache_dir(root, split_dir, hint)
+  try:
+    return pipeline.open_split(split_dir, data_config, cache_root)
+  except OSError as e:
+    where = os.path.abspath(e.filename) if isinstance(getattr(e, "filename", None), str) else ""
+    if e.errno in (errno.EACCES, errno.EROFS, errno.EPERM) and where.startswith(root):
+      raise OSError(f"{split_dir}: its preprocessing cache must be built but {where} cannot be written "
+                    f"({e.strerror}); set {hint} to a writable directory") from None
+    raise

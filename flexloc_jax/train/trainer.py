@@ -121,9 +121,11 @@ def resolve_data_root(config) -> str:
 
 
 def open_splits(config, root: str, names=SPLITS) -> dict:
-  """{split name: cached split} of the dataset at `root` (caches built on first use)."""
+  """{split name: cached split} of the dataset at `root` (caches built on first use; a cache that cannot be
+  built where it belongs is one line saying to set data.cache_dir)."""
   cache = config.data.cache_dir or None
-  return {name: pipeline.open_split(os.path.join(root, name), config.data, cache) for name in names}
+  hint = "data.cache_dir (--config.data.cache_dir=DIR)"
+  return {name: preflight.open_split(os.path.join(root, name), config.data, hint, cache) for name in names}
 
 
 def _open_data(config) -> dict:
@@ -312,8 +314,5 @@ def _test(config, workdir: str, run: setup.Setup, loop: _Loop, test_split, ckpts
                                             run.eval_step, run.mesh))
   ckpts.close()
   if sharding.is_primary():  # one writer: several processes writing at once interleave into corrupt JSON
-    tmp = os.path.join(workdir, f".results.json.tmp-{os.getpid()}")
-    with open(tmp, "w") as fh:
-      json.dump(results, fh, indent=2)
-    os.replace(tmp, os.path.join(workdir, "results.json"))
+    write_text_atomic(os.path.join(workdir, "results.json"), json.dumps(results, indent=2))
   return results
