@@ -87,6 +87,7 @@ RESUME_SAFE_KEYS = (
     "data.simulate_if_missing",  # only used while the data root is absent
     "model.imagenet_weights",   # read only by a run that starts without a checkpoint
     "model.cnn_conv", "model.resnet_conv",  # another convolution implementation of the same parameters
+    "train.compute_dtype",      # the activations' dtype: params and optimizer state are float32 either way
 )
 RESUME_SAFE_SECTIONS = ("sharding", "pretrain")  # devices and layout; pretraining runs only before step 0
 
