@@ -11,7 +11,9 @@ Stages, each a function below:
   3. resume: restore the newest checkpoint of the workdir (model, optimizer, data position) if any;
   4. loop: the jitted train step (modality dropout drawn inside), progress line, JSONL metrics, validation +
      checkpoints every `train.eval_every` steps, NaN/inf stop;
-  5. test: the best checkpoint on the test views (eval/evaluate.py, the same code as bin/evaluate).
+  5. test: the best checkpoint on the test views (eval/evaluate.py, the same code as bin/evaluate);
+  6. report (bin/train, unless --noevaluate; `closing_report`): bin/evaluate's full report of the best
+     checkpoint on the test views into `<workdir>/eval`, so that the quick start ends with report.md and plots.
 
 Devices (flexloc_jax/runtime/sharding.py, config.sharding): the steps are jitted once over a mesh of every
 device of every process, with explicit in/out shardings: the batch split over the mesh, parameters and
@@ -316,3 +318,35 @@ def _test(config, workdir: str, run: setup.Setup, loop: _Loop, test_split, ckpts
   if sharding.is_primary():  # one writer: several processes writing at once interleave into corrupt JSON
     write_text_atomic(os.path.join(workdir, "results.json"), json.dumps(results, indent=2))
   return results
+
+
+# ------------------------------------------------------------------------------------------ 6. report
+
+
+def closing_report(workdir: str) -> dict | None:
+  """bin/train's last stage: `evaluate.evaluate` of the workdir's best checkpoint on the test views, with
+  bin/evaluate's defaults, into `<workdir>/eval` (what `bin/evaluate --workdir=WORKDIR` writes), then the paths
+  of report.md and the plots and one result line: the headline estimator's view-average error, its R² and the
+  constant baseline's error (the number the error is read against). Returns report.json's dict.
+
+  bin/evaluate is a single-process program: in a job of several processes nothing is evaluated (None) and
+  the command to run afterwards is printed instead."""
+  if jax.process_count() > 1:
+    log(f"evaluate: skipped in a multi-process job; run bin/evaluate --workdir={workdir} on one host")
+    return None
+  out_dir = os.path.join(workdir, "eval")
+  doc = evaluate.evaluate([workdir], out_dir=out_dir, split="test")
+  from flexloc_jax.eval.report import fmt  # matplotlib and the report's helpers: only once there is a report
+  paths = [os.path.join(out_dir, n) for n in ("report.md", "cdf.png", "trajectory.png")]
+  log("report: " + ", ".join(p for p in paths if os.path.exists(p)))
+  agg = doc["aggregate"][doc["headline"]]
+  line = (f"result: {doc['variant']['conditioning']} ({doc['variant']['size']}), {doc['headline']} estimate, "
+          f"test view average {fmt(agg['view_average_cm'])} cm")
+  r2 = agg.get("overall", {}).get("r2")
+  if r2 is not None and r2.get("mean") is not None:
+    line += f", R² {fmt(r2, 3)}"
+  const = doc.get("constant")
+  if const:
+    line += f"; constant baseline {fmt(const['view_average_cm'])} cm"
+  log(line)
+  return doc

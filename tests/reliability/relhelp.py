@@ -32,7 +32,7 @@ def train_cmd(workdir: str, root: str, *, kill_in_save: Optional[str] = None, **
   """bin/train's command line; with `kill_in_save` ("STEP:PHASE") the wrapper that runs bin/train and SIGKILLs
   it inside that checkpoint save (give the process `env(kill_in_save)` too)."""
   program = KILL_IN_SAVE if kill_in_save else os.path.join(ROOT, "bin", "train")
-  return ([sys.executable, program, f"--config={ROOT}/configs/condconv.py:tiny",
+  return ([sys.executable, program, f"--config={ROOT}/configs/condconv.py:tiny", "--noevaluate",
            f"--workdir={workdir}"] + [f"--config.{k}={v}" for k, v in overrides(root, **train_overrides).items()])
 
 

@@ -106,7 +106,7 @@ class Run:
   def train_command(self) -> list:
     args = [sys.executable, os.path.join(ROOT, "bin", "train"),
             f"--config={os.path.join(ROOT, 'configs', self.row.config + '.py')}:{self.size}",
-            f"--workdir={self.workdir}"]
+            f"--workdir={self.workdir}", "--noevaluate"]  # each split's evaluation is its own eval_command
     return args + [f"--config.{k}={_flag_value(v)}" for k, v in self.overrides().items()]
 
   def eval_dir(self, split: str) -> str:
