@@ -72,6 +72,29 @@ def matrix_to_quat(rotation: jax.Array) -> jax.Array:
   return q / xp.linalg.norm(q, axis=-1, keepdims=True)
 
 
+def quat_to_matrix(quat) -> np.ndarray:
+  """Rotation matrices (..., 3, 3) of scalar-last quaternions (..., 4) [qx, qy, qz, qw], numpy float64.
+
+  The inverse of `matrix_to_quat` (scipy's `Rotation.from_quat(q).as_matrix()`): q and -q give the same
+  matrix. The quaternion must be of unit norm within `ORTHONORMAL_TOL` (`PoseError` otherwise); it is
+  normalised before use.
+  """
+  q = np.asarray(quat, np.float64)
+  if q.shape[-1:] != (4,):
+    raise PoseError(f"quaternion: expected shape (..., 4) [qx, qy, qz, qw], got {q.shape}")
+  if not np.all(np.isfinite(q)):
+    raise PoseError("quaternion: contains NaN or inf")
+  norm = np.linalg.norm(q, axis=-1, keepdims=True)
+  if np.any(np.abs(norm - 1.0) > ORTHONORMAL_TOL):
+    raise PoseError(f"quaternion: not of unit norm (|q| = {float(norm.reshape(-1)[0]):.4g}; expected 1 within "
+                    f"{ORTHONORMAL_TOL:g})")
+  x, y, z, w = np.moveaxis(q / norm, -1, 0)
+  rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+          [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+          [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+  return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
 def pose7(rotation: jax.Array, position_m: jax.Array) -> jax.Array:
   """The 7-value pose `[qx, qy, qz, qw, px, py, pz]` from R (..., 3, 3) and the position in metres (..., 3).
 

@@ -361,8 +361,9 @@ def _limit_metadata_cache(f: h5py.File) -> h5py.File:
 class SplitInfo:
   """What `scan_split` learns from the key listings alone (no frame is decoded).
 
-  timestamps: (F,) int64, the sorted mocap timestamps; one frame is emitted per entry.
-  files: {('mocap', 0) or (modality, node_id): path of the HDF5 file}.
+  timestamps: (F,) int64, the sorted mocap timestamps; one frame is emitted per entry. A split scanned
+    with `require_mocap=False` that has no mocap.hdf5 takes every timestamp any node file holds instead.
+  files: {('mocap', 0) or (modality, node_id): path of the HDF5 file}; ('mocap', 0) absent without mocap.
   stream_timestamps: same keys -> (K,) int64 sorted top-level keys of that file.
   """
   split_dir: str
@@ -376,12 +377,17 @@ class SplitInfo:
   def num_frames(self) -> int:
     return int(self.timestamps.shape[0])
 
+  @property
+  def has_mocap(self) -> bool:
+    """False for a recording without mocap.hdf5 (`scan_split(require_mocap=False)`): no poses, no car."""
+    return ("mocap", 0) in self.files
+
   def source_files(self) -> list:
     """The split's HDF5 paths in FL's reading order: mocap, then mmwave, realsense, respeaker, zed per node."""
     stem_of = {m: MODALITY_SOURCES[m][0] for m in self.modalities}
     keys = sorted((k for k in self.files if k[0] != "mocap"),
                   key=lambda k: (FILE_STEMS.index(stem_of[k[0]]), k[1]))
-    return [self.files[("mocap", 0)]] + [self.files[k] for k in keys]
+    return [self.files[("mocap", 0)]] * self.has_mocap + [self.files[k] for k in keys]
 
 
 @dataclasses.dataclass
@@ -396,10 +402,11 @@ class Frame:
   """
   index: int                 # Position of this frame in the split (0..F-1).
   timestamp: int             # 13-digit milliseconds.
-  car_cm: np.ndarray         # (3,) float64 [x, y (vertical), z] cm; NaN cells filled from the last finite frame.
+  car_cm: np.ndarray         # (3,) float64 [x, y (vertical), z] cm; NaN cells filled from the last finite frame
+                             # (NaN without ground truth: iter_frames(require_car=False) before any, no mocap).
   car_filled: bool           # True when car_cm was (partly) filled over a mocap dropout.
-  node_rot: np.ndarray       # (N, 3, 3) float64 global->local rotation per node (node_ids order).
-  node_pos_cm: np.ndarray    # (N, 3) float64 node position, cm.
+  node_rot: np.ndarray       # (N, 3, 3) float64 global->local rotation per node (node_ids order); NaN without mocap.
+  node_pos_cm: np.ndarray    # (N, 3) float64 node position, cm; NaN without mocap.
   sensors: dict
   # (modality, node) whose latest sample holds NaN/inf: unavailable (absent from `sensors`) until the next
   # finite sample of that stream.
@@ -491,13 +498,16 @@ def _require_dataset(f: h5py.File, path: str, names: list, node: int, dataset: s
 
 
 def scan_split(split_dir, node_ids: Sequence[int] = DEFAULT_NODE_IDS,
-               modalities: Sequence[str] = MODALITIES) -> SplitInfo:
+               modalities: Sequence[str] = MODALITIES, *, require_mocap: bool = True) -> SplitInfo:
   """Opens every file of a split, validates the layout and key names, and returns the frame timestamps.
 
   Cheap: only key listings, the first group of each file and, in a node file, the groups up to the first
   that holds the modality's dataset are read. Raises GdtmFormatError on a missing directory/file, an
   unreadable HDF5 file, a non-13-digit key, a wrong group layout, a node file none of whose groups holds its
   dataset (an empty file is a stream that recorded nothing: masked), or no frames at all.
+  `require_mocap=False` accepts a recording without mocap.hdf5 (a room without motion capture, deployed
+  with known node poses): its frames are then every timestamp of any node file (GDTM aligns all streams on
+  one grid), with neither node poses nor a car position.
   """
   split_dir = os.path.abspath(os.fspath(split_dir))
   node_ids = _validate_node_ids(node_ids)
@@ -505,6 +515,8 @@ def scan_split(split_dir, node_ids: Sequence[int] = DEFAULT_NODE_IDS,
   if not os.path.isdir(split_dir):
     raise GdtmFormatError(f"{split_dir}: split directory does not exist")
   files = {("mocap", 0): os.path.join(split_dir, MOCAP_FILE)}
+  if not require_mocap and not os.path.lexists(files[("mocap", 0)]):
+    del files[("mocap", 0)]
   for n in node_ids:
     node_dir = os.path.join(split_dir, f"node_{n}")
     if not os.path.isdir(node_dir):
@@ -533,6 +545,11 @@ def scan_split(split_dir, node_ids: Sequence[int] = DEFAULT_NODE_IDS,
           raise GdtmFormatError(f"{path} /{first}: expected a group holding '{want}', found {found}")
         if key[0] != "mocap":
           _require_dataset(f, path, names, key[1], MODALITY_SOURCES[key[0]][1])
+  if ("mocap", 0) not in files:
+    timestamps = np.unique(np.concatenate([np.zeros(0, np.int64)] + list(stream_ts.values())))
+    if timestamps.size == 0:
+      raise GdtmFormatError(f"{split_dir}: no frames (no mocap.hdf5, and no node file holds a timestamp group)")
+    return SplitInfo(split_dir, node_ids, modalities, timestamps, files, stream_ts)
   timestamps = stream_ts[("mocap", 0)]
   if timestamps.size == 0:
     raise GdtmFormatError(f"{files[('mocap', 0)]}: no frames (no /<timestamp>/mocap groups)")
@@ -542,9 +559,10 @@ def scan_split(split_dir, node_ids: Sequence[int] = DEFAULT_NODE_IDS,
 class _MocapParser:
   """Parses `/<ts>/mocap` JSON into (car (3,) m, node R (N,3,3), node T (N,3) m), caching rotation checks."""
 
-  def __init__(self, path: str, node_ids: tuple):
+  def __init__(self, path: str, node_ids: tuple, require_car: bool = True):
     self.path = path
     self.node_ids = node_ids
+    self.require_car = require_car  # False: a frame without a 'truck' entry has a NaN car (no ground truth).
     self._checked_rotations: set = set()
 
   def __call__(self, raw, ts: int):
@@ -567,9 +585,9 @@ class _MocapParser:
           raise GdtmFormatError(f"{where}: node field 'id' {o['id']!r} is not an integer")
         nodes[o["id"]] = o
     cars = [o for o in objs if o["type"] == "truck"]
-    if len(cars) != 1:
+    if len(cars) != 1 and (self.require_car or cars):
       raise GdtmFormatError(f"{where}: expected exactly one 'truck' entry (FlexLoc assumes one car), found {len(cars)}")
-    car = self._vector(cars[0], "position", 3, f"{where} truck")
+    car = self._vector(cars[0], "position", 3, f"{where} truck") if cars else np.full(3, np.nan)
     if np.any(np.abs(car[np.isfinite(car)]) > MAX_POSITION_M):
       raise GdtmFormatError(f"{where} truck: position {car.tolist()} is outside +-{MAX_POSITION_M:g} m")
     rots, poss = [], []
@@ -667,7 +685,7 @@ def _decode(modality: str, raw, where: str, audio_len: int, radar_hw: tuple) -> 
 
 def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: Sequence[str] = MODALITIES, *,
                 audio_len: int = AUDIO_LEN, radar_hw: tuple = RADAR_HW,
-                max_fill_ms: Optional[float] = None) -> Iterator[Frame]:
+                max_fill_ms: Optional[float] = None, require_car: bool = True) -> Iterator[Frame]:
   """Yields one decoded `Frame` per mocap timestamp, in time order, streaming (one frame in memory).
 
   `split` is a split directory or the `SplitInfo` of `scan_split` (then its node_ids/modalities are used).
@@ -679,15 +697,19 @@ def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: S
   unavailable (`Frame.stale` names it), so a stream that stopped, or whose clock is off from mocap's, is
   masked rather than repeated (None: held without limit, as FL's cacher does).
   NaN car cells take the last fully finite car position; a non-finite first frame is an error.
+  `require_car=False` (a recording deployed without ground truth): a mocap frame may have no 'truck' entry
+  and the car may be NaN until its first finite position (`car_cm` NaN: no ground truth at that frame). A
+  `SplitInfo` without mocap (`scan_split(require_mocap=False)`) gives NaN node poses and car at every frame.
   """
   info = split if isinstance(split, SplitInfo) else scan_split(split, node_ids, modalities)
   streams = [k for k in info.files if k[0] != "mocap"]
-  mocap_path = info.files[("mocap", 0)]
+  mocap_path = info.files.get(("mocap", 0))
+  no_pose = (np.full((len(info.node_ids), 3, 3), np.nan), np.full((len(info.node_ids), 3), np.nan))
   files = {}
   try:
     for key, path in info.files.items():
       files[key] = _open_h5(path)
-    parse = _MocapParser(mocap_path, info.node_ids)
+    parse = _MocapParser(mocap_path, info.node_ids, require_car)
     # Every timestamp of every file, in order; a per-stream cursor says whether it has this timestamp.
     all_ts = np.unique(np.concatenate([info.stream_timestamps[k] for k in info.files]))
     cursor = {k: 0 for k in streams}
@@ -710,18 +732,23 @@ def iter_frames(split, node_ids: Sequence[int] = DEFAULT_NODE_IDS, modalities: S
             dirty.add(k)
       if frame_index >= mocap_ts.shape[0] or mocap_ts[frame_index] != ts:
         continue
-      try:
-        ds = files[("mocap", 0)].get(f"{ts}/mocap")
-        is_dataset = isinstance(ds, h5py.Dataset)
-        raw_mocap = ds[()] if is_dataset else None
-      except H5_ERRORS as e:
-        raise _h5_error(mocap_path, f"/{ts}/mocap", e) from None
-      if not is_dataset:
-        raise GdtmFormatError(f"{mocap_path} /{ts}: expected a dataset 'mocap' (JSON string)")
-      car_m, node_rot, node_pos_m = parse(raw_mocap, ts)
+      if mocap_path is None:  # No motion capture: poses come from elsewhere, no ground truth.
+        car_m, (node_rot, node_pos_m) = np.full(3, np.nan), no_pose
+      else:
+        try:
+          ds = files[("mocap", 0)].get(f"{ts}/mocap")
+          is_dataset = isinstance(ds, h5py.Dataset)
+          raw_mocap = ds[()] if is_dataset else None
+        except H5_ERRORS as e:
+          raise _h5_error(mocap_path, f"/{ts}/mocap", e) from None
+        if not is_dataset:
+          raise GdtmFormatError(f"{mocap_path} /{ts}: expected a dataset 'mocap' (JSON string)")
+        car_m, node_rot, node_pos_m = parse(raw_mocap, ts)
       car_cm = car_m * 100.0
       filled = not np.all(np.isfinite(car_cm))
-      if filled:
+      if filled and last_finite is None and not (require_car and mocap_path is not None):
+        filled = False  # No finite position yet, and none required: this frame has no ground truth.
+      elif filled:
         if last_finite is None:
           raise GdtmFormatError(f"{mocap_path} /{ts}/mocap: first frame has no finite car position "
                                 f"{car_m.tolist()}; cannot forward-fill a mocap dropout at the start")

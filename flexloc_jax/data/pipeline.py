@@ -89,6 +89,19 @@ def normalize_radar(range_doppler: np.ndarray, mean: float, std: float) -> np.nd
   return ((range_doppler.astype(np.float32) - np.float32(mean)) / np.float32(std)).astype(np.float32)
 
 
+def preprocess_sensor(modality: str, x: np.ndarray, pre: dict) -> np.ndarray:
+  """One decoded sample (`gdtm.Frame.sensors[(modality, node)]`) -> its model input, as the cache stores it:
+  images resized and stretched (`stretch_resize`), radar standardised (`normalize_radar`), audio as decoded.
+  `pre` is `preprocess_config(config.data)`; the cache build and bin/predict's streaming pass share this."""
+  if modality == "camera":
+    return stretch_resize(x, pre["camera_hw"])
+  if modality == "depth":
+    return stretch_resize(x, pre["depth_hw"])
+  if modality == "audio":
+    return x
+  return normalize_radar(x, pre["radar_mean"], pre["radar_std"])
+
+
 # ---------------------------------------------------------------------------------------------- config + key
 
 
@@ -445,14 +458,8 @@ def _preprocess(frames, pre: dict, writers: dict, specs: dict, grouper, bar) -> 
         chunk["modality_mask"][row, j, k] = x is not None
         if x is None:
           chunk[m][row, j] = 0  # Masked; never read as data.
-        elif m == "camera":
-          chunk[m][row, j] = stretch_resize(x, pre["camera_hw"])
-        elif m == "depth":
-          chunk[m][row, j] = stretch_resize(x, pre["depth_hw"])
-        elif m == "audio":
-          chunk[m][row, j] = x
         else:
-          chunk[m][row, j] = normalize_radar(x, pre["radar_mean"], pre["radar_std"])
+          chunk[m][row, j] = preprocess_sensor(m, x, pre)
     rot64[row], pos64_cm[row] = fr.node_rot, fr.node_pos_cm
     chunk["node_rot"][row] = fr.node_rot
     chunk["node_pos"][row] = fr.node_pos_cm

@@ -59,6 +59,29 @@ def _update(x, p, mean, cov, available):
   return jnp.where(available, x_new, x), jnp.where(available, p_new, p)
 
 
+def initial_state(init_pos_var=INIT_POS_VAR_CM2, init_vel_var=INIT_VEL_VAR_CM2_S2):
+  """The diffuse start (x0 (4,), P0 (4, 4)): x0 = 0, so the first estimate is the first observation."""
+  x0 = jnp.zeros(4, jnp.float32)
+  p0 = jnp.diag(jnp.array([init_pos_var, init_pos_var, init_vel_var, init_vel_var], jnp.float32))
+  return x0, p0
+
+
+def step(state, obs_mean, obs_cov, obs_mask, dt, std_acc=DEFAULT_STD_ACC_CM_S2):
+  """One frame of the filter (traceable): predict `state` = (x (4,), P (4, 4)) over `dt` seconds (0 at a
+  sequence's first frame: A = I, Q = 0), then update it with every available observation, obs_mean (K, 2),
+  obs_cov (K, 2, 2), obs_mask (K,). Returns (the new state, (filtered mean (2,), covariance (2, 2))). This is
+  `filter_sequence`'s scan body, and the online filter of flexloc_jax.deploy calls it one frame at a time."""
+  x, p = state
+  a, q = transition(dt, std_acc)
+  x, p = a @ x, a @ p @ a.T + q
+
+  def observe(carry, obs):
+    return _update(*carry, *obs), None
+
+  (x, p), _ = jax.lax.scan(observe, (x, p), (obs_mean, obs_cov, obs_mask))
+  return (x, p), (x[:2], p[:2, :2])
+
+
 def filter_sequence(obs_mean, obs_cov, obs_mask, dt, std_acc=DEFAULT_STD_ACC_CM_S2,
                     init_pos_var=INIT_POS_VAR_CM2, init_vel_var=INIT_VEL_VAR_CM2_S2):
   """Filters one sequence; returns the filtered position mean (T, 2) and covariance (T, 2, 2).
@@ -67,24 +90,13 @@ def filter_sequence(obs_mean, obs_cov, obs_mask, dt, std_acc=DEFAULT_STD_ACC_CM_
   previous frame (dt[0] is ignored: the first frame is not predicted). A frame without any available
   observation is predicted only.
   """
-  x0 = jnp.zeros(4, jnp.float32)
-  p0 = jnp.diag(jnp.array([init_pos_var, init_pos_var, init_vel_var, init_vel_var], jnp.float32))
   dt = jnp.asarray(dt, jnp.float32).at[0].set(0.0)  # A = I, Q = 0: no prediction before the first frame.
 
-  def step(carry, frame):
-    x, p = carry
-    mean, cov, mask, dt_t = frame
-    a, q = transition(dt_t, std_acc)
-    x, p = a @ x, a @ p @ a.T + q
-
-    def observe(carry, obs):
-      return _update(*carry, *obs), None
-
-    (x, p), _ = jax.lax.scan(observe, (x, p), (mean, cov, mask))
-    return (x, p), (x[:2], p[:2, :2])
+  def scan_step(carry, frame):
+    return step(carry, *frame, std_acc)
 
   frames = (jnp.asarray(obs_mean, jnp.float32), jnp.asarray(obs_cov, jnp.float32), jnp.asarray(obs_mask, bool), dt)
-  _, (mean, cov) = jax.lax.scan(step, (x0, p0), frames)
+  _, (mean, cov) = jax.lax.scan(scan_step, initial_state(init_pos_var, init_vel_var), frames)
   return mean, cov
 
 

@@ -99,7 +99,9 @@ def write_cdf(out_dir: str, labelled_errors: Sequence[tuple]) -> None:
 
 
 def write_trajectory(path: str, frames: dict, est: dict, view_id: int, view_name: str, title: str) -> None:
-  """Top-down (x right, z down the page, as bin/show_frames) true and predicted paths, node poses."""
+  """Top-down (x right, z down the page, as bin/show_frames) true and predicted paths, node poses. Frames
+  without ground truth (`target` NaN, or no `target` at all: a recording deployed without mocap) draw the
+  prediction only."""
   import matplotlib
   matplotlib.use("Agg")
   from matplotlib import patches
@@ -107,8 +109,10 @@ def write_trajectory(path: str, frames: dict, est: dict, view_id: int, view_name
   rows = np.nonzero(frames["view"] == view_id)[0]
   rows = rows[np.argsort(frames["frame"][rows], kind="stable")]
   fig, ax = plt.subplots(figsize=(6.4, 6.4))
-  gt = frames["target"][rows] / 100.0
-  ax.plot(gt[:, 0], gt[:, 1], "-", color="k", lw=1.5, label="ground truth")
+  gt = frames["target"][rows] / 100.0 if "target" in frames else np.full((len(rows), 2), np.nan)
+  gt = gt[np.isfinite(gt).all(axis=1)]
+  if len(gt):
+    ax.plot(gt[:, 0], gt[:, 1], "-", color="k", lw=1.5, label="ground truth")
   mean, cov = est["frame"]
   ax.plot(mean[rows, 0] / 100, mean[rows, 1] / 100, ".", color="C0", ms=3, alpha=0.6, label="prediction (frame)")
   if "kalman" in est:
@@ -128,7 +132,8 @@ def write_trajectory(path: str, frames: dict, est: dict, view_id: int, view_name
     ax.arrow(pos[k, 0], pos[k, 2], 0.5 * fwd[0], 0.5 * fwd[2], width=0.03, color=f"C{k + 4}")
     ax.text(pos[k, 0] - 0.35 * fwd[0], pos[k, 2] - 0.35 * fwd[2], f"node {k + 1}\n{pos[k, 1]:.2f} m high",
             ha="center", va="center", fontsize=7, color=f"C{k + 4}")
-  ax.plot(gt[0, 0], gt[0, 1], "o", color="k", ms=5, label="start")
+  start = gt[0] if len(gt) else mean[rows[0]] / 100
+  ax.plot(start[0], start[1], "o", color="k", ms=5, label="start")
   pts = np.concatenate([gt, mean[rows] / 100, pos[:, [0, 2]]])
   lo, hi = pts.min(0) - 0.6, pts.max(0) + 0.6                         # room for the node labels
   ax.set_xlim(lo[0], hi[0])

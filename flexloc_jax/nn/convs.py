@@ -201,7 +201,11 @@ def winograd_tile(batch: int, h: int, w: int, c: int) -> int:
   filter gradient's (tile + 2)^2 x C x O intermediate cost per channel pair, not per pixel, so a map small
   against its channels takes a smaller tile or none. The thresholds on batch * h * w / c come from timing
   tiles 0, 2 and 4 on ResNet-18's layers at 3x270x480, batches 4 and 12, fwd + bwd with the batch over 2
-  host devices on a 2-core CPU (bin/bench peer.winograd_layers times them; docs/PERFORMANCE.md)."""
+  host devices on a 2-core CPU (bin/bench peer.winograd_layers times them; docs/PERFORMANCE.md).
+  A symbolic batch (jax.export's shape polymorphism, bin/export) takes one sample's tile: every tile is the
+  same convolution, and one sample is what a streaming deployment runs."""
+  if not isinstance(batch, int):  # a symbolic dimension of jax.export, not a number
+    batch = 1
   r = batch * h * w / c
   return 4 if r >= 16 else 2 if r >= 4 else 0
 
