@@ -17,6 +17,11 @@ Everything is measured in one run on this machine, and every ratio is measured s
   S.infer.batch1_ms          eval forward latency of one frame (condconv); batch64_samples_per_s its throughput;
                              measured in a fresh process that compiles only the eval step (an inference
                              process); S.infer_in_bench_process is the same in this process, after training
+  S.localizer                deploy.Localizer.update per frame (condconv, initial weights, online Kalman on):
+                             median / p90 / mean ms over `frames` frames of every modality from every node at the
+                             simulator preset's raw sizes (preprocessing + the compiled batch-1 forward and filter
+                             step), split into preprocess_ms and step_ms; `export` the same from a jax.export
+                             artifact (Localizer.from_export); measured in a fresh process, as `S.infer`
   S.compile_s                first-call time of the condconv train step (trace + compile)
   S.compiles_per_100_steps   programs in the jitted step's cache after 100 steps (cpu; 10 at paper size) with
                              varied dropout draws and random missing sensors: 1 = compiled once
@@ -84,6 +89,7 @@ VARIANTS = {"early": "none", "condconv": "condconv", "cln": "cln", "late": "late
 BATCH = {"tiny": 4, "cpu": 32, "paper": 4}  # train batch per size (paper: a small batch on a CPU)
 STEPS = {"tiny": 2, "cpu": 20, "paper": 8}  # timed steps per variant (interleaved)
 COMPILE_CHECK_STEPS = {"tiny": 5, "cpu": 100, "paper": 10}  # steps over which compilations are counted
+LOCALIZER_FRAMES = {"tiny": 12, "cpu": 200, "paper": 20}  # frames timed through deploy.Localizer.update
 
 
 def log(msg: str) -> None:
@@ -269,16 +275,88 @@ def bench_infer_fresh(size: str, reps: int, timeout_s: float = 1800) -> dict:
   that compiles nothing but the eval step (what an inference or evaluation process is). It inherits this
   process's environment: XLA_FLAGS (host devices) and the malloc setting (`malloc.tune()`, FLEXLOC_MALLOC).
   The same measured in the bench process itself, after its train steps, is `S.infer_in_bench_process`."""
+  return _fresh_child(f"bench._infer_child({size!r}, {int(reps)})", f"inference ({size})", timeout_s)
+
+
+def _localizer_frames(size: str, count: int, seed: int = 0) -> list:
+  """`count` raw frames (every modality from every node, as gdtm.Frame.sensors holds them) at the simulator
+  preset `size`'s image sizes: random content, for timing only."""
+  from flexloc_jax.sim import simulate
+  preset = simulate.get_preset(size)
+  rng = np.random.default_rng(seed)
+  cfg = config_lib.get_config("condconv", size)
+  n = cfg.data.num_nodes
+  frames = []
+  for _ in range(count):
+    frames.append({"camera": [rng.integers(0, 256, (*preset.camera_hw, 3), np.uint8) for _ in range(n)],
+                   "depth": [rng.integers(0, 256, tuple(preset.depth_hw), np.uint8) for _ in range(n)],
+                   "audio": [rng.uniform(-1, 1, (cfg.data.audio_channels, cfg.data.audio_len)).astype(np.float32)
+                             for _ in range(n)],
+                   "radar": [(4000 + 300 * rng.standard_normal(tuple(cfg.data.radar_hw))).astype(np.float32)
+                             for _ in range(n)]})
+  return frames
+
+
+def _localizer_times(loc, frames: list) -> dict:
+  """Median / p90 / mean ms of `loc.update` over `frames` (after two warm-up frames), and the medians of its
+  preprocessing and compiled-step parts."""
+  n = loc.num_nodes
+  loc.set_poses([(np.eye(3), (k, 1.0, -k)) for k in range(n)])
+  total, pre, step = [], [], []
+  t0_ms = 1_700_000_000_000
+  for i, frame in enumerate(frames):
+    t0 = time.perf_counter()
+    loc.update(frame, timestamp_ms=t0_ms + 66 * i)
+    if i >= 2:
+      total.append(1000 * (time.perf_counter() - t0))
+      pre.append(loc.last["preprocess_ms"])
+      step.append(loc.last["step_ms"])
+  return {"median_ms": float(np.median(total)), "p90_ms": float(np.percentile(total, 90)),
+          "mean_ms": float(np.mean(total)), "preprocess_ms": float(np.median(pre)), "step_ms": float(np.median(step)),
+          "frames": len(total)}
+
+
+def _localizer_child(size: str, count: int) -> None:
+  """Entry of `bench_localizer_fresh`'s subprocess: one JSON line with the Localizer's per-frame latency."""
+  import tempfile
+  from flexloc_jax.deploy import Localizer
+  from flexloc_jax.deploy import export as export_lib
+  from flexloc_jax.sim import simulate
+  cfg = config_lib.get_config(VARIANTS["condconv"], size)
+  model = models.build_model(cfg)
+  variables = models.init_variables(model, jax.random.key(0), cfg)
+  frames = _localizer_frames(size, count)
+  t0 = time.perf_counter()
+  loc = Localizer.from_model(model, variables, cfg.data)
+  out = {"compile_s": time.perf_counter() - t0, **_localizer_times(loc, frames)}
+  with tempfile.TemporaryDirectory() as tmp:
+    path = os.path.join(tmp, "model.jaxexport")
+    export_lib.export_model(model, variables, cfg, path)
+    out["export"] = _localizer_times(Localizer.from_export(path), frames)
+  preset = simulate.get_preset(size)
+  out.update(raw_camera_hw=list(preset.camera_hw), raw_depth_hw=list(preset.depth_hw),
+             model_camera_hw=list(cfg.data.camera_hw), nodes=cfg.data.num_nodes, smooth=True,
+             malloc=os.environ.get("FLEXLOC_MALLOC", "tuned"))
+  print(json.dumps(out), flush=True)
+
+
+def bench_localizer_fresh(size: str, frames: int, timeout_s: float = 1800) -> dict:
+  """`S.localizer`: deploy.Localizer's per-frame latency in a new process (what a deployed localizer is), with
+  this process's environment (XLA_FLAGS, FLEXLOC_MALLOC)."""
+  return _fresh_child(f"bench._localizer_child({size!r}, {int(frames)})", f"localizer {size}", timeout_s)
+
+
+def _fresh_child(call: str, what: str, timeout_s: float) -> dict:
+  """Runs `flexloc_jax.lab.bench.<call>` in a subprocess (malloc tuned first, as bin/* do) -> its last JSON line."""
   import subprocess
   root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
-  code = ("from flexloc_jax.runtime import malloc; malloc.tune()\n"
-          f"from flexloc_jax.lab import bench; bench._infer_child({size!r}, {int(reps)})")
+  code = f"from flexloc_jax.runtime import malloc; malloc.tune()\nfrom flexloc_jax.lab import bench; {call}"
   env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
   res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=timeout_s)
   lines = res.stdout.strip().splitlines()
   if res.returncode != 0 or not lines:
     tail = (res.stderr.strip().splitlines() or ["no output"])[-1]
-    raise RuntimeError(f"bench: the inference subprocess ({size}) exited {res.returncode}: {tail}")
+    raise RuntimeError(f"bench: the {what} subprocess exited {res.returncode}: {tail}")
   return json.loads(lines[-1])
 
 
@@ -720,6 +798,8 @@ def run(sizes=("cpu", "paper"), steps: dict | None = None, peer: bool = True, pi
     log(f"{size}: inference (a fresh process, then this one)")
     res["infer"] = bench_infer_fresh(size, reps=5 if size == "cpu" else 2)
     res["infer_in_bench_process"] = bench_infer(condconv, reps=5 if size == "cpu" else 2)
+    log(f"{size}: streaming Localizer (a fresh process)")
+    res["localizer"] = bench_localizer_fresh(size, frames=LOCALIZER_FRAMES.get(size, 50))
     if profile_parts:
       log(f"{size}: profile breakdown (condconv)")
       res["profile"] = {"condconv": profile(condconv, reps=5 if size == "cpu" else 2),
