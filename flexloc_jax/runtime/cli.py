@@ -18,6 +18,17 @@ from flexloc_jax.runtime import interrupt, malloc
 USER_ERRORS = (ValueError, OSError, FloatingPointError)  # OSError covers missing files, permissions, full disk
 
 
+def quiet_xla_log() -> None:
+  """XLA's C++ log (tsl logging, read from TF_CPP_MIN_LOG_LEVEL when it first logs) at FATAL only, in our
+  binaries' processes, unless FLEXLOC_DEBUG or the user's own TF_CPP_MIN_LOG_LEVEL is set. Its ERROR-level
+  'Very slow compile?' alarm (xla/service/slow_operation_alarm.cc) fires whenever one compile runs long, as a
+  cpu-size model's does on a loaded machine; bin/train prints its own 'compiling the train step ...' line and
+  the compile's time instead. XLA's real failures reach Python as exceptions, reported as usual. Library
+  users' processes are left as they are."""
+  if not os.environ.get("FLEXLOC_DEBUG"):
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+
 def _guard(main):
   def wrapped(argv):
     # Orbax logs every checkpoint operation (INFO/WARNING), and a failed write as a traceback per background
@@ -75,6 +86,7 @@ def _parse_flags(argv):
 def run(main, required=()):
   """absl `app.run(main)` with `required` flags marked and user errors reported on one line."""
   malloc.tune()  # before the XLA runtime starts its threads: step buffers stay mapped (runtime/malloc.py)
+  quiet_xla_log()  # before jax is imported (bin/* import it inside main)
   for name in required:
     flags.mark_flag_as_required(name)
   # jax logs an INFO line for every accelerator plugin it does not find; not news for a CPU user.

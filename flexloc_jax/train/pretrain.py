@@ -19,7 +19,7 @@ from flexloc_jax.data import pipeline
 from flexloc_jax.data.batch import host_inputs
 from flexloc_jax.data.subsets import SubsetSplit
 from flexloc_jax.runtime import sharding
-from flexloc_jax.runtime.log import log
+from flexloc_jax.runtime.log import Eta, log
 from flexloc_jax.train import setup
 
 
@@ -175,12 +175,19 @@ def _fit(cfg, split, steps: int, *, select=lambda b: b, seed: int, label: str, m
   it = pipeline.BatchIterator(split, b, shuffle=True, seed=seed, shard_index=shard[0], shard_count=shard[1])
   base = jax.random.key(seed)
   t0 = time.time()
+  eta = Eta(steps)  # this backbone's steps left, at the mean step time after the compile
   state, metrics = run.state, {}
   for i in range(steps):
+    if i == 0:
+      log(f"{label}: compiling the train step ...")
     batch = sharding.shard_batch(host_inputs(select(next(it))), run.batch_sharding, b)
     state, metrics = run.train_step(state, batch, jax.random.fold_in(base, i))
+    if i == 0:
+      jax.block_until_ready(metrics)
+      log(f"{label}: compiled the train step and ran step 1 in {time.time() - t0:.1f} s")
+      eta.first_step_done(1)
     if (i + 1) % max(1, cfg.train.log_every) == 0 or i + 1 == steps:
       m = jax.device_get(metrics)
       log(f"{label} step {i + 1}/{steps} loss {m['loss']:.3f} dist {m['dist_cm']:.1f} cm "
-          f"({(i + 1) / (time.time() - t0):.1f} steps/s)")
+          f"({(i + 1) / (time.time() - t0):.1f} steps/s, {eta.text(i + 1)})")
   return state

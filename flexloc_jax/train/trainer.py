@@ -44,7 +44,7 @@ from flexloc_jax.eval.predict import predict
 from flexloc_jax.models import weights
 from flexloc_jax.runtime import checkpointing, interrupt, sharding
 from flexloc_jax.runtime.fileio import write_text_atomic
-from flexloc_jax.runtime.log import MetricWriter, fmt_eta, log
+from flexloc_jax.runtime.log import Eta, MetricWriter, log
 from flexloc_jax.sim import simulate
 from flexloc_jax.train import preflight, setup
 from flexloc_jax.train.pretrain import merge_pretrained, pretrain_backbones
@@ -267,6 +267,8 @@ class _Loop:
     base_rng = jax.random.key(config.seed)
     t0 = last_t = time.time()
     last_step = self.start
+    eta = Eta(t.num_steps)
+    validated = False  # a validation has run in this process (its eval step compiled)
     log(f"train: {config_lib.variant_name(config)} ({config.size}), steps {self.start}->"
         f"{t.num_steps}, batch {t.batch_size}, {len(self.splits['train'])} train frames, workdir {self.workdir}, "
         f"mesh {dict(run.mesh.shape)} ({jax.process_count()} process{'es' if jax.process_count() > 1 else ''}, "
@@ -276,23 +278,35 @@ class _Loop:
         if self.stop.requested:
           self.save_on_signal(self.start)
         for step in range(self.start, t.num_steps):
+          if step == self.start:  # the first call compiles (minutes at cpu size; a persistent-cache hit: seconds)
+            log("compiling the train step ...")
           batch = sharding.shard_batch(host_inputs(next(self.train_it)), run.batch_sharding, t.batch_size)
           self.state, m = run.train_step(self.state, batch, jax.random.fold_in(base_rng, step))
           m = sharding.to_host(m)
           self._check(step, m)
           done = step + 1
+          if step == self.start:
+            log(f"compiled the train step and ran step {done} in {time.time() - t0:.1f} s")
+            eta.first_step_done(done)
           if done % t.log_every == 0 or done == t.num_steps:
             now = time.time()
             sps = (done - last_step) * t.batch_size / max(now - last_t, 1e-9)
-            eta = (t.num_steps - done) * (now - last_t) / max(done - last_step, 1)
+            # validations still to come, this step's included (it follows this line)
+            vals_left = t.num_steps // t.eval_every - (done - 1) // t.eval_every + (t.num_steps % t.eval_every > 0)
             log(f"step {done}/{t.num_steps} loss {m['loss']:.3f} dist {m['dist_cm']:.1f} cm "
-                f"|g| {m['grad_norm']:.2f} {sps:.1f} samples/s ETA {fmt_eta(eta)}")
+                f"|g| {m['grad_norm']:.2f} {sps:.1f} samples/s {eta.text(done, vals_left)}")
             self.writer.write(done, "train", {k: v for k, v in m.items() if k not in ("finite", "exploded")}
                               | {"samples_per_s": sps})
             last_t, last_step = now, done
           if done % t.eval_every == 0 or done == t.num_steps:
+            before = time.time()
             self.validate_and_save(done)
             last_t = time.time()  # Keep validation and checkpoint time out of the training rate.
+            if done == eta.step0:  # right after the first step: restart the step clock after it
+              eta.first_step_done(done)
+            else:  # the first validation compiles the eval step: not a sample of a validation's time
+              eta.pause(last_t - before, sample=validated)
+            validated = True
           if self.stop.requested:
             self.save_on_signal(done)
     finally:
