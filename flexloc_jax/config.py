@@ -29,6 +29,76 @@ def parse_arg(arg: str | None) -> str:
   return size
 
 
+def key_comments() -> dict:
+  """{'section.key': comment} for every field this file sets, read from its source, so that bin/train
+  --print_config shows the comments written here (the one place they are kept). A field's comment is its
+  inline comment with the comment lines indented under it, else the comment block right above it."""
+  import ast
+  import inspect
+  import io
+  import sys
+  import tokenize
+  src = inspect.getsource(sys.modules[__name__])
+  lines = src.splitlines()
+  inline = {}  # line number -> (column, text) of a comment after code
+  for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+    if tok.type == tokenize.COMMENT and lines[tok.start[0] - 1][:tok.start[1]].strip():
+      inline[tok.start[0]] = (tok.start[1], tok.string[1:].strip())
+
+  def comment_only(n: int):  # (column, text) of line n when it holds a comment alone
+    text = lines[n - 1] if 0 < n <= len(lines) else ""
+    return (len(text) - len(text.lstrip()), text.strip()[1:].strip()) if text.strip().startswith("#") else None
+
+  def comment(node) -> str:
+    own = [inline[n] for n in range(node.lineno, node.end_lineno + 1) if n in inline]
+    if own:
+      parts, n = [t for _, t in own], node.end_lineno + 1
+      while (c := comment_only(n)) and c[0] > node.col_offset:  # continued under the code, not a new block
+        parts.append(c[1])
+        n += 1
+    else:
+      parts, n = [], node.lineno - 1
+      while (c := comment_only(n)) and c[0] == node.col_offset:
+        parts.insert(0, c[1])
+        n -= 1
+    return " ".join(parts)
+
+  funcs = {f.name: f for f in ast.parse(src).body if isinstance(f, ast.FunctionDef)}
+  sections = {"get_config": ""}  # function -> section, from get_config's `c.data = _data(size)` lines
+  for node in ast.walk(funcs["get_config"]):
+    if (isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Attribute)
+        and isinstance(node.value, ast.Call) and isinstance(node.value.func, ast.Name)):
+      sections[node.value.func.id] = node.targets[0].attr
+  out = {}
+  for name, section in sections.items():
+    for node in ast.walk(funcs[name]):
+      if not (isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Attribute)):
+        continue
+      if isinstance(node.value, ast.Call) and getattr(node.value.func, "id", "") in sections:
+        continue  # a section, not a field
+      out[f"{section}.{node.targets[0].attr}".lstrip(".")] = comment(node)
+  return out
+
+
+def describe(config: ml_collections.ConfigDict) -> str:
+  """Every key of `config` as `key = value  # comment`, one a line (bin/train --print_config): the names the
+  `--config.key=value` flags take, the values this run would use and what each one means."""
+  comments = key_comments()
+  rows = []
+
+  def walk(prefix: str, node) -> None:
+    for key in node.keys():
+      value, name = node[key], f"{prefix}{key}"
+      if isinstance(value, ml_collections.ConfigDict):
+        walk(f"{name}.", value)
+      else:
+        rows.append((f"{name} = {value!r}", comments.get(name, "")))
+
+  walk("", config)
+  width = max(len(r) for r, _ in rows)
+  return "\n".join(f"{r:<{width}}  # {c}" if c else r for r, c in rows)
+
+
 def variant_name(config) -> str:
   """The variant a config is of: 'late' for the late-fusion model, else its conditioning."""
   return "late" if config.model.name == "late" else config.model.conditioning
@@ -66,7 +136,7 @@ def _data(size: str) -> ml_collections.ConfigDict:
   d.audio_channels = 4               # Raw microphones (respeaker columns 1..4).
   d.audio_len = 1056                 # Samples per 66 ms frame at 16 kHz (shorter chunks right-padded).
   d.radar_mean = 4353.0              # Radar scaling: (x - mean) / std, GDTM's own loader constants.
-  d.radar_std = 705.0
+  d.radar_std = 705.0                # Radar scaling std (with radar_mean).
   # Forward fill (docs/DATA.md, "Poses and frames"): a stream's latest sample stands in for at most this many
   # ms; past that the (node, modality) is masked and counted. 330 = 5 frames of GDTM's 66 ms grid: longer than
   # the slowest stream's sample period (the radar's ~4 Hz, 250 ms) by a frame, so a stream stored at its own

@@ -16,6 +16,7 @@ from absl import app, flags
 from flexloc_jax.runtime import interrupt, malloc
 
 USER_ERRORS = (ValueError, OSError, FloatingPointError)  # OSError covers missing files, permissions, full disk
+HELP_FLAGS = ("--help", "-help", "-h", "-?", "--helpshort", "-helpshort", "--helpfull", "-helpfull", "--helpxml")
 
 
 def quiet_xla_log() -> None:
@@ -64,9 +65,14 @@ def _without_closed_loop(previous):
 
 
 def _parse_flags(argv):
-  """absl's parser, but a bad flag or config override (unknown key, wrong type) is one line, exit 2."""
+  """absl's parser, but a bad flag or config override (unknown key, wrong type) is one line, exit 2, and a
+  help flag exits 0 after its text (absl exits 1, as if asking for help were an error)."""
   try:
     return flags.FLAGS(argv)
+  except SystemExit as e:
+    if e.code == 1 and any(a.split("=")[0] in HELP_FLAGS for a in argv[1:]):
+      sys.exit(0)
+    raise
   except Exception as e:  # config_flags raises KeyError/AttributeError/TypeError for bad overrides.
     if os.environ.get("FLEXLOC_DEBUG"):
       raise
@@ -76,9 +82,13 @@ def _parse_flags(argv):
     text = str(inner)
     if "Traceback" in text:  # config_flags embeds the config file's traceback: keep its last line.
       text = text.split("Traceback")[0] + text.strip().splitlines()[-1]
-    msg = " ".join(text.split()).strip("\"'") or type(e).__name__
+    msg = " ".join(text.split())
+    if len(msg) > 1 and msg[0] == msg[-1] and msg[0] in "\"'":  # a quoted message (a KeyError's repr): unquote
+      msg = msg[1:-1]
+    msg = msg or type(e).__name__
     if isinstance(e, (KeyError, AttributeError)):
-      msg = f"unknown config key {msg.replace(chr(39), '')} (config files lock their keys; see bin/summary or the config file)"
+      msg = (f"unknown config key {msg.replace(chr(39), '')} (config files lock their keys; "
+             f"bin/train --config=FILE --print_config lists every key)")
     print(f"error: {msg}", file=sys.stderr)
     sys.exit(2)
 
