@@ -13,7 +13,8 @@ Stages:
      whose headline it is, the late-fusion baseline; with `smooth` for the others too);
   4. metrics per view and overall, aggregated as mean +- std over runs (seeds), like the paper's Table I
      (eval/metrics.py);
-  5. outputs in `out_dir` (default `<first workdir>/eval`): report.md, report.json, cdf.png, cdf.csv,
+  5. outputs in `out_dir` (default `<first workdir>/eval`, or `eval-<modes>` for another split, rolled poses,
+     the latest checkpoint or smoothing: `default_out_dir`): report.md, report.json, cdf.png, cdf.csv,
      predictions.csv, summary.json, trajectory.png (eval/report.py).
 
 Unlike the reference's scripts (docs/DATA.md, "Reference evaluation scripts") every frame counts (no skipped
@@ -138,7 +139,7 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   runs = [load_run(w, checkpoint) for w in workdirs]
   check_same_variant(runs)
   config = runs[0].config
-  out_dir = os.path.abspath(out_dir or os.path.join(runs[0].workdir, "eval"))
+  out_dir = os.path.abspath(out_dir or default_out_dir(runs[0].workdir, split, pose, checkpoint, smooth))
   split_data = open_eval_split(config, split, data_root, cache_dir)
   view_names = split_data.view_names
   if trajectory_view is not None and trajectory_view not in view_names:
@@ -178,6 +179,17 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
   log(f"evaluate: {doc['headline']}: view average {report.fmt(agg['view_average_cm'])} cm; per view " +
       ", ".join(f"{v} {report.fmt(s['mean_cm'])}" for v, s in agg["views"].items()) + f"; outputs in {out_dir}")
   return doc
+
+
+def default_out_dir(workdir: str, split: str = "test", pose: str = "true", checkpoint: str = "best",
+                    smooth: bool = False) -> str:
+  """Where an evaluation goes without --out: `<workdir>/eval` for the default one (the test split, true poses,
+  the best checkpoint, no smoothing: bin/train's closing report), else `<workdir>/eval-<modes>`, one part per
+  choice that differs, in this order: the split, 'rolled', 'latest', 'smooth' (`eval-rolled`,
+  `eval-val-smooth`); so that another evaluation never overwrites the default report."""
+  modes = ([split] if split != "test" else []) + (["rolled"] if pose == "rolled" else []) + (
+      ["latest"] if checkpoint == "latest" else []) + (["smooth"] if smooth else [])
+  return os.path.join(workdir, "-".join(["eval"] + modes))
 
 
 def constant_baseline(config, data_root: Optional[str], frames: dict, view_names,

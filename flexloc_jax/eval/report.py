@@ -177,7 +177,10 @@ def markdown(doc: dict) -> str:
   """report.md from the report.json document."""
   lines = []
   v = doc["variant"]
-  lines.append(f"# Evaluation: {v['conditioning']} ({v['size']}), split `{doc['split']}`, {len(doc['runs'])} run(s)")
+  n_runs = len(doc["runs"])
+  runs = "1 run" if n_runs == 1 else f"{n_runs} runs"
+  over_runs = "1 run (no std)" if n_runs == 1 else f"mean ± std over {n_runs} runs"  # std needs two runs
+  lines.append(f"# Evaluation: {v['conditioning']} ({v['size']}), split `{doc['split']}`, {runs}")
   lines.append("")
   lines.append(f"Data: `{doc['data_root']}`. Headline estimator: **{doc['headline']}** "
                f"({doc['estimators'][doc['headline']]}).")
@@ -197,7 +200,7 @@ def markdown(doc: dict) -> str:
   for est, agg in doc["aggregate"].items():
     lines.append(f"## Error per view: {est} ({doc['estimators'][est]})")
     lines.append("")
-    lines.append("Mean Euclidean error (cm) on the ground plane, mean ± std over runs (Table I layout).")
+    lines.append(f"Mean Euclidean error (cm) on the ground plane, {over_runs} (Table I layout).")
     lines.append("")
     const = doc.get("constant")
     lines.append("| model | " + " | ".join(views + ["average", "R² (all frames)"]) + " |")
@@ -220,7 +223,7 @@ def markdown(doc: dict) -> str:
     lines.append("")
   lines.append("## Modality subsets")
   lines.append("")
-  lines.append("Inputs restricted by masking `modality_mask`; view-average mean error (cm), mean ± std over runs. "
+  lines.append(f"Inputs restricted by masking `modality_mask`; view-average mean error (cm), {over_runs}. "
                "Frames whose subset has no available input still count (the model's output without inputs).")
   lines.append("")
   ests = list(doc["aggregate"])
