@@ -469,8 +469,29 @@ def test_localizer_latency_section(tiny_run):
   assert out["frames"] == 3 and 0 < out["median_ms"] <= out["p90_ms"] and out["step_ms"] > 0
 
 
-@pytest.mark.slow  # ~50 s: a fresh process compiling the tiny model twice (in-process and exported)
+@pytest.mark.slow  # ~30 s: a fresh process compiling the tiny model twice (in-process and exported)
 def test_bench_localizer_in_a_fresh_process():
   from flexloc_jax.lab import bench
   out = bench.bench_localizer_fresh("tiny", 6)
   assert out["median_ms"] > 0 and out["export"]["median_ms"] > 0 and out["frames"] == 4
+
+
+@pytest.mark.slow  # ~40 s: writes a 40- and a 400-frame recording and runs the prediction pass over each in a child
+def test_predict_memory_is_flat_in_the_recording_length(tiny_run, tmp_path):
+  """Peak RSS of a process running bin/predict's pass (video included) over 10x the frames stays within a
+  few tens of MB: the recording is streamed, not loaded."""
+  from conftest import write_raw_split
+  code = ("import resource, sys\nfrom flexloc_jax.runtime import malloc; malloc.tune()\n"
+          "from flexloc_jax.deploy import predict\n"
+          "predict.predict_recording(sys.argv[1], sys.argv[2], out_dir=sys.argv[3], smooth=True, progress=False)\n"
+          "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+  peak = {}
+  for frames in (40, 400):
+    rec = str(tmp_path / f"rec{frames}")
+    write_raw_split(rec, num_frames=frames, seed=1)
+    proc = subprocess.run([sys.executable, "-c", code, tiny_run, rec, str(tmp_path / f"out{frames}")],
+                          capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=ROOT), timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    peak[frames] = int(proc.stdout.strip().splitlines()[-1]) / 1024  # MB
+    assert len(list(csv.DictReader(open(tmp_path / f"out{frames}" / "tracks.csv")))) == frames
+  assert peak[400] < peak[40] + 30, peak  # 360 more frames decode to ~60 MB: loading them would show
