@@ -18,8 +18,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-import tiny
-
 from flexloc_jax import pose
 from flexloc_jax.data import gdtm
 from flexloc_jax.data.batch import host_inputs
@@ -448,10 +446,11 @@ def test_localizer_holds_slow_streams_and_checks_its_input(tiny_run, tiny_root, 
   assert loc.last["modalities"] == {} and not loc.last["has_input"]
   for bad, needle in (({"lidar": {1: 0}}, "unknown modality"),
                       ({"camera": {4: frame["camera"][1]}}, "node 4; expected 1..3"),
-                      ({"camera": {1: frame["camera"][1][..., 0]}}, "frame['camera'][node 1]: expected uint8 (H, W, 3)"),
+                      ({"camera": {1: frame["camera"][1][..., 0]}},
+                       "frame['camera'][node 1]: expected uint8 (H, W, 3)"),
                       ({"audio": [frame["audio"][1]]}, "1 entries; expected one per node"),
                       ({"radar": {2: frame["radar"][2][:10]}}, "expected float (256, 16)")):
-    with pytest.raises(ValueError, match=__import__("re").escape(needle)):
+    with pytest.raises(ValueError, match=re.escape(needle)):
       loc.update(bad, timestamp_ms=t + 3000)
   with pytest.raises(ValueError, match="before the previous frame"):
     loc.update({}, timestamp_ms=t)

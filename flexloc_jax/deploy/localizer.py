@@ -46,7 +46,8 @@ def _validate(modality: str, x, pre: dict, where: str) -> np.ndarray:
     ok = a.dtype == np.uint8 and a.ndim == 2 and min(a.shape) > 0
     expected = "uint8 (H, W) grey of the colour-mapped depth image"
   elif modality == "audio":
-    ok = a.dtype.kind == "f" and a.ndim == 2 and a.shape[0] == pre["audio_channels"] and 1 <= a.shape[1] <= pre["audio_len"]
+    ok = (a.dtype.kind == "f" and a.ndim == 2 and a.shape[0] == pre["audio_channels"]
+          and 1 <= a.shape[1] <= pre["audio_len"])
     expected = f"float ({pre['audio_channels']}, n <= {pre['audio_len']}) raw microphone samples"
     if ok and a.shape[1] < pre["audio_len"]:
       a = np.pad(a, ((0, 0), (0, pre["audio_len"] - a.shape[1])))  # the reader's right zero-padding

@@ -28,7 +28,6 @@ skips the update of a frame without any input (bin/evaluate feeds the model's ou
 from __future__ import annotations
 
 import csv
-import io
 import json
 import os
 import sys
@@ -144,8 +143,8 @@ class _Progress:
       return
     self.last = now
     rate = done / max(now - self.start, 1e-9)
-    log(f"predict: {done}/{self.total} frames, {rate:.1f} frames/s, "
-        f"{'done in ' + fmt_eta(now - self.start) if final else 'ETA ' + fmt_eta((self.total - done) / max(rate, 1e-9))}")
+    left = f"done in {fmt_eta(now - self.start)}" if final else f"ETA {fmt_eta((self.total - done) / max(rate, 1e-9))}"
+    log(f"predict: {done}/{self.total} frames, {rate:.1f} frames/s, {left}")
 
 
 class _Sink:

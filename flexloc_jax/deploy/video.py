@@ -92,8 +92,8 @@ class TrackVideo:
                 (40, 40, 220), 2)
     cv2.circle(img, centre, 4, (40, 40, 220), -1)
     cv2.putText(img, caption, (6, HEIGHT - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1)
-    cv2.putText(img, f"view {self.view_name}  x right, z down, 1 m grid" + ("  black: truth" if len(self.truth) else ""),
-                (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1)
+    title = f"view {self.view_name}  x right, z down, 1 m grid" + ("  black: truth" if len(self.truth) else "")
+    cv2.putText(img, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1)
     return img
 
   def _tile(self, image: Optional[np.ndarray], node: int) -> np.ndarray:
