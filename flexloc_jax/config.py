@@ -178,9 +178,9 @@ def _model(variant: str, size: str) -> ml_collections.ConfigDict:
   m.resnet_frozen_stages = 2 if paper else 0  # Frozen: stem + layer1..layerK (reference freezes K=2).
   # Image backbones' BatchNorm batch statistics in training: per node (the reference runs each node's images
   # through its backbone separately: statistics over one node's B samples, running statistics updated once per
-  # node) or over all B x N rows at once. Per node at paper size, as the reference; the other sizes keep the
-  # pooled statistics until the cpu-size comparison is measured (docs/FINDINGS.md).
-  m.batchnorm_per_node = paper
+  # node) or over all B x N rows at once. Per node at cpu and paper size, as the reference (at cpu size the
+  # two gave the same accuracy and step time: docs/FINDINGS.md); tiny keeps the pooled statistics.
+  m.batchnorm_per_node = size != "tiny"
   # ResNet-18 conv: auto (winograd on CPU, xla elsewhere: models/spec.py resolve_convs) | winograd (3x3
   # stride-1 convs by Winograd F(4x4 or 2x2, 3x3), the other 3x3 and 1x1 as patch matmuls, the stem's filter
   # gradient a matmul: the faster form on XLA CPU) | xla (XLA's convolution); the same parameters.

@@ -67,7 +67,7 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   assert {r.row.name for r in full} - {r.row.name for r in default} == {"early-3x", "cln-3x"}  # opt-in rows
   named = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=False, variants=["cln-3x"])
   assert [r.name for r in named] == ["cln-3x-seed0"]  # naming an opt-in row runs it
-  per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN if r.study != "batchnorm"}
+  per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN}
   assert len(full) == sum(per_row.values()) and per_row["condconv"] == 3 and per_row["early-1view"] == 1
   plan_steps, plan_pre = reproduce.STEPS["cpu"]["full"]
   assert all(r.steps == plan_steps * (3 if r.row.name.endswith("-3x") else 1) for r in full)

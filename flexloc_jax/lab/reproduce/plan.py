@@ -57,10 +57,6 @@ PLAN = (
     # Opt-in (--steps_study): ~9 min a run on 2 cores (the two together 9m40s at --jobs=2, 2026-12-17).
     PlanRow("early-3x", "early", "steps", seeds="one", steps_factor=3, opt_in=True),
     PlanRow("cln-3x", "cln", "steps", seeds="one", steps_factor=3, opt_in=True),
-    # BatchNorm statistics per node (the reference's, model.batchnorm_per_node) against over the batch of all
-    # nodes (the cpu size's default), for the two models whose camera and depth CNNs have BatchNorm. Opt-in.
-    PlanRow("early-bnnode", "early", "batchnorm", (("model.batchnorm_per_node", True),), opt_in=True),
-    PlanRow("condconv-bnnode", "condconv", "batchnorm", (("model.batchnorm_per_node", True),), opt_in=True),
 )
 MOTIVATION_TRAIN_FRACTION = 0.8
 

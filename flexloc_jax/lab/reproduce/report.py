@@ -70,6 +70,11 @@ def _pct(x: Optional[float], digits: int = 1) -> str:
   return "n/a" if x is None else f"{x:+.{digits}f}%"
 
 
+def _share(x: Optional[float]) -> str:
+  """A fraction as a percentage: 0.683 -> '68%'."""
+  return "n/a" if x is None else f"{100 * x:.0f}%"
+
+
 def collect(runs: Sequence[Run], outcomes: Optional[dict] = None) -> dict:
   """Per plan row: the finished runs' numbers from their results.json and eval-<split>/report.json.
   `outcomes`: this invocation's records by run name (they know failures no workdir records)."""
@@ -488,8 +493,8 @@ def _table1_section(aggs: dict, main: Sequence[str], views: Sequence[str]) -> li
     paper_avg = (f"{paper[2]:.2f} ± {paper[3]:.2f}" if paper else
                  f"{PAPER['averages'][name]:.2f}" if name in PAPER["averages"] else "—")
     add(f"| {LABELS.get(name, name)} | {a['seeds']} | " + " | ".join(_fmt(a["views"].get(v)) for v in views) +
-        f" | **{_fmt(a['average'])}** | {_fmt(a['r2'])} | {_pct(a['coverage_1sigma']['mean'], 0)} / "
-        f"{_pct(a['coverage_2sigma']['mean'], 0)} | {paper_avg} |")
+        f" | **{_fmt(a['average'])}** | {_fmt(a['r2'])} | {_share(a['coverage_1sigma']['mean'])} / "
+        f"{_share(a['coverage_2sigma']['mean'])} | {paper_avg} |")
   const = next((aggs[n]["constant"] for n in main if aggs[n].get("constant")), None)
   if const:
     add(f"| Constant (train mean) | | " + " | ".join("" for _ in views) +
