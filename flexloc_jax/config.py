@@ -14,6 +14,9 @@ it is, with the measurement behind it, is in docs/ (FINDINGS.md, PERFORMANCE.md)
 """
 from __future__ import annotations
 
+import json
+import os
+
 import ml_collections
 
 SIZES = ("tiny", "cpu", "paper")
@@ -286,3 +289,57 @@ def _sharding() -> ml_collections.ConfigDict:
   s.host_devices = -1                # Single-process CPU runs: XLA host devices, one batch shard each (-1: one per
                                      # core, capped to divide the batch sizes; 1: one device).
   return s
+
+
+# ------------------------------------------------------------------------------------ a workdir's config
+
+
+def _overlay(base: ml_collections.ConfigDict, saved: dict, where: str, path: str) -> None:
+  """Writes `saved` values into `base` in place; tuples stay tuples, unknown saved keys are ignored."""
+  for key, value in saved.items():
+    if key not in base:
+      continue  # A field removed since the run: it cannot matter to the current code.
+    name = f"{where}.{key}"
+    current = base[key]
+    try:
+      if isinstance(current, ml_collections.ConfigDict):
+        if not isinstance(value, dict):
+          raise TypeError(f"expected a dict, got {type(value).__name__}")
+        _overlay(current, value, name, path)
+      elif isinstance(current, tuple):
+        base[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+      else:
+        base[key] = value
+    except (TypeError, ValueError) as e:
+      raise ValueError(f"{path}: {name}: {e}") from None
+
+
+def saved_variant(saved: dict) -> str:
+  """The variant of a saved config dict. Runs from before `model.name` existed said 'late' as a conditioning;
+  such a config is read as the late model with no conditioning (it is rewritten in place)."""
+  model = saved["model"]
+  if model.get("conditioning") == "late":
+    model["conditioning"], model["name"] = "none", "late"
+  return "late" if model.get("name") == "late" else model["conditioning"]
+
+
+def load_config(workdir: str) -> ml_collections.ConfigDict:
+  """The run's config: `<workdir>/config.json` over the defaults of its conditioning and size."""
+  path = os.path.join(workdir, "config.json")
+  if not os.path.isdir(workdir):
+    raise FileNotFoundError(f"--workdir={workdir}: no such directory")
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{path}: missing (a bin/train workdir holds config.json)")
+  try:
+    with open(path) as fh:
+      saved = json.load(fh)
+    variant = saved_variant(saved)
+    size = saved["size"]
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise ValueError(f"{path}: not a config written by bin/train ({type(e).__name__}: {e})") from None
+  try:
+    config = get_config(variant, size)
+  except ValueError as e:
+    raise ValueError(f"{path}: {e}") from None
+  _overlay(config, saved, "config", path)
+  return config

@@ -31,8 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from flexloc_jax.data import MODALITIES, pipeline
-from flexloc_jax.deploy import export as export_lib
-from flexloc_jax.deploy import poses as poses_lib
+from flexloc_jax.deploy.export import input_specs, load_export
+from flexloc_jax.deploy.poses import NodePoses, as_poses
 from flexloc_jax.eval import kalman
 
 
@@ -72,7 +72,7 @@ class Localizer:
     self.smooth, self.std_acc, self.source = bool(smooth), float(std_acc), source
     self.max_fill_ms = float(self.pre["max_fill_ms"])
     self._variables = variables
-    specs = export_lib.input_specs(self.pre, 1)
+    specs = input_specs(self.pre, 1)
     self._inputs = {name: np.zeros(shape, dtype) for name, shape, dtype in specs}   # (1, N, ...) buffers
     self._held = {}     # (modality index, node index) -> timestamp of the sample in the buffers
     self._poses = None
@@ -116,7 +116,7 @@ class Localizer:
   @classmethod
   def from_export(cls, path: str, **kw) -> "Localizer":
     """A bin/export artifact and its sidecar (deploy/export.py); this package only preprocesses and filters."""
-    exported, side = export_lib.load_export(path)
+    exported, side = load_export(path)
     names = [i["name"] for i in side["inputs"]]
     return cls(lambda _, inputs: exported.call(*[inputs[n] for n in names]), (), side["preprocessing"],
                source=path, **kw)
@@ -126,7 +126,7 @@ class Localizer:
   def set_poses(self, poses) -> None:
     """The node poses (a poses file, a poses dict or (rotation or quaternion, position m) pairs: deploy/poses.py).
     Restarts the filter and forgets held samples: the nodes are somewhere else now."""
-    p = poses_lib.as_poses(poses, self.num_nodes)
+    p = as_poses(poses, self.num_nodes)
     for name, value in p.arrays().items():
       self._inputs[name][0] = value
     self._poses = p
@@ -197,7 +197,7 @@ class Localizer:
     return (km, kc) if self.smooth else (mean, cov)
 
   @property
-  def poses(self) -> Optional[poses_lib.NodePoses]:
+  def poses(self) -> Optional[NodePoses]:
     return self._poses
 
   def __repr__(self) -> str:

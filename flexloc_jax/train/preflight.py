@@ -11,6 +11,7 @@ import jax
 import numpy as np
 
 from flexloc_jax import models
+from flexloc_jax.config import load_config
 from flexloc_jax.data import SPLITS, pipeline
 from flexloc_jax.runtime import checkpointing
 
@@ -112,7 +113,6 @@ def check_resume_config(config, workdir: str) -> list:
   any other key (the model, the data, the seed) raises ValueError listing the changed keys, and config.json is
   left as it is. A workdir without config.json or without a sealed checkpoint has nothing to resume: [].
   """
-  from flexloc_jax.eval.runs import load_config  # the stored config over its variant's current defaults
   path = os.path.join(workdir, "config.json")
   sealed = any(checkpointing.intact_steps(os.path.join(workdir, d)) for d in ("checkpoints", "best"))
   if not (os.path.isfile(path) and sealed):
