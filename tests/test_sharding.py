@@ -170,7 +170,10 @@ def compare_training(a: dict, b: dict, steps: int, lr: float = 5e-4) -> dict:
   roundoff, and two correct programs that sum in different orders disagree on it by up to 2 lr per step. So
   every element is bounded by Adam's step (`param_over_lr_steps` <= 2), and only a small fraction of them may
   differ by more than 1e-5 (`moved_fraction`; under 1% in these tests' runs); a wrong step (a missing or
-  doubled reduction, another batch) moves most of them, and changes the losses and first moments.
+  doubled reduction, another batch) moves most of them, and changes the losses and first moments. Those
+  drifted elements make the next gradients differ a little too, so the first moments agree to a fraction of
+  their largest value (`mu_abs_over_top`: up to ~1e-3 after 3-4 steps on the tiny data), where a missing or
+  doubled reduction is off by half or all of it.
   """
   pa, pb, ma, mb = _flat(a["params"]), _flat(b["params"]), _flat(a["mu"]), _flat(b["mu"])
   top = max(float(np.abs(v).max()) for v in mb.values())
@@ -189,7 +192,7 @@ def assert_same_training(r: dict, loss_rel: float = 1e-5) -> None:
   """compare_training's bounds for two correct programs on the same batches."""
   assert r["loss_rel"] < loss_rel, r
   assert r["param_over_lr_steps"] <= 2.0 + 1e-3 and r["moved_fraction"] < 0.05, r
-  assert r["mu_abs_over_top"] < 1e-4, r
+  assert r["mu_abs_over_top"] < 5e-3, r
 
 
 def worker_four_devices(root, out_path):
