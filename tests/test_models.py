@@ -541,6 +541,7 @@ def test_unknown_conv_impl_is_a_config_error(key):
     models.ModelSpec.from_config(cfg)
 
 
+@pytest.mark.slow  # an eager apply of a fresh model (~15 s)
 def test_cross_attention_attends_over_several_pose_tokens_with_weights_that_vary(tiny):
   """The cross_attention baseline's queries (backbone tokens, adapter tokens) attend to P pose tokens: its
   weights sum to 1 over the P keys and differ between queries and samples. With one key they would be 1."""
