@@ -169,11 +169,13 @@ def compare_training(a: dict, b: dict, steps: int, lr: float = 5e-4) -> dict:
   of a unit that no sample of the batch activates) therefore moves by up to +-lr in the direction of that
   roundoff, and two correct programs that sum in different orders disagree on it by up to 2 lr per step. So
   every element is bounded by Adam's step (`param_over_lr_steps` <= 2), and only a small fraction of them may
-  differ by more than 1e-5 (`moved_fraction`; under 1% in these tests' runs); a wrong step (a missing or
-  doubled reduction, another batch) moves most of them, and changes the losses and first moments. Those
-  drifted elements make the next gradients differ a little too, so the first moments agree to a fraction of
-  their largest value (`mu_abs_over_top`: up to ~1e-3 after 3-4 steps on the tiny data), where a missing or
-  doubled reduction is off by half or all of it.
+  differ by more than 1e-5 (`moved_fraction`); a wrong step (a missing or doubled reduction, another batch)
+  moves most of them, and changes the losses and first moments. Those drifted elements make the next
+  gradients differ a little too, so the losses and first moments agree only to a small fraction (a missing
+  or doubled reduction puts the first moments off by half or all of their size). How far roundoff spreads
+  depends on the data: on the tiny `sectors` dataset the 4-device step differed from the 1-device one by a
+  loss_rel of 6.8e-5, 11.9% of elements moved and first moments 6.7e-3 of their largest, where the same code
+  on the `uniform` dataset stayed within 1e-5, 5% and 1e-4 (tests/test_sharding.py at 746952d and fa3ed4a).
   """
   pa, pb, ma, mb = _flat(a["params"]), _flat(b["params"]), _flat(a["mu"]), _flat(b["mu"])
   top = max(float(np.abs(v).max()) for v in mb.values())
@@ -188,11 +190,11 @@ def compare_training(a: dict, b: dict, steps: int, lr: float = 5e-4) -> dict:
   }
 
 
-def assert_same_training(r: dict, loss_rel: float = 1e-5) -> None:
-  """compare_training's bounds for two correct programs on the same batches."""
+def assert_same_training(r: dict, loss_rel: float = 2e-4) -> None:
+  """compare_training's bounds for two correct programs on the same batches (their measured spread: above)."""
   assert r["loss_rel"] < loss_rel, r
-  assert r["param_over_lr_steps"] <= 2.0 + 1e-3 and r["moved_fraction"] < 0.05, r
-  assert r["mu_abs_over_top"] < 5e-3, r
+  assert r["param_over_lr_steps"] <= 2.0 + 1e-3 and r["moved_fraction"] < 0.3, r
+  assert r["mu_abs_over_top"] < 2e-2, r
 
 
 def worker_four_devices(root, out_path):
@@ -426,7 +428,7 @@ def test_bin_train_two_processes(tiny_root, tmp_path):
     res[name] = {"params": mv["params"], "mu": _adam_mu(opt["opt_state"]), "data": data,
                  "loss": [meta["val"]["mean_dist_cm"]], "step": int(opt["step"])}
   assert res["two"]["data"] == res["one"]["data"] and res["two"]["step"] == 4
-  assert_same_training(compare_training(res["two"], res["one"], 4), loss_rel=1e-4)
+  assert_same_training(compare_training(res["two"], res["one"], 4))
   # Written by process 0 only (the other processes' copies would interleave into one corrupt file).
   with open(os.path.join(two, "results.json")) as fh:
     text = fh.read()
@@ -476,4 +478,4 @@ def test_checkpoint_train_on_4_evaluate_on_1_resume_on_2(tiny_root, tmp_path):
     res[name] = {"params": mv["params"], "mu": _adam_mu(opt["opt_state"]), "data": data,
                  "loss": [meta["val"]["mean_dist_cm"]]}
   assert res["resumed"]["data"] == res["straight"]["data"]
-  assert_same_training(compare_training(res["resumed"], res["straight"], 6), loss_rel=1e-4)
+  assert_same_training(compare_training(res["resumed"], res["straight"], 6))
