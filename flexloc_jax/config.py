@@ -291,6 +291,17 @@ def _sharding() -> ml_collections.ConfigDict:
   return s
 
 
+def flat_dict(d: dict, prefix: str = "") -> dict:
+  """A nested config dict as {"section.key": value} (what resume and variant checks compare)."""
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, dict):
+      out.update(flat_dict(v, f"{prefix}{k}."))
+    else:
+      out[f"{prefix}{k}"] = v
+  return out
+
+
 # ------------------------------------------------------------------------------------ a workdir's config
 
 

@@ -9,7 +9,7 @@ from typing import Optional, Sequence
 
 import ml_collections
 
-from flexloc_jax.config import load_config
+from flexloc_jax.config import flat_dict, load_config
 from flexloc_jax import models
 from flexloc_jax.data import SPLITS
 from flexloc_jax.data.subsets import SubsetSplit, train_view_frames
@@ -63,21 +63,11 @@ _SAME_VARIANT_IGNORED = ("seed", "data.root", "data.cache_dir", "data.simulate_i
                          "data.sim_preset", "model.imagenet_weights")
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-  out = {}
-  for k, v in d.items():
-    if isinstance(v, dict):
-      out.update(_flat(v, f"{prefix}{k}."))
-    else:
-      out[f"{prefix}{k}"] = v
-  return out
-
-
 def check_same_variant(runs: Sequence[Run]) -> None:
   """All runs share the model, data and size config (seeds and data locations may differ)."""
-  first = _flat(runs[0].config.to_dict())
+  first = flat_dict(runs[0].config.to_dict())
   for run in runs[1:]:
-    other = _flat(run.config.to_dict())
+    other = flat_dict(run.config.to_dict())
     for key in sorted(set(first) | set(other)):
       if key in _SAME_VARIANT_IGNORED or not (key.startswith(("model.", "data.")) or key == "size"):
         continue

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from flexloc_jax import models
-from flexloc_jax.config import load_config
+from flexloc_jax.config import flat_dict, load_config
 from flexloc_jax.data import SPLITS, pipeline
 from flexloc_jax.runtime import checkpointing
 
@@ -93,16 +93,6 @@ RESUME_SAFE_KEYS = (
 RESUME_SAFE_SECTIONS = ("sharding", "pretrain")  # devices and layout; pretraining runs only before step 0
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-  out = {}
-  for k, v in d.items():
-    if isinstance(v, dict):
-      out.update(_flat(v, f"{prefix}{k}."))
-    else:
-      out[f"{prefix}{k}"] = v
-  return out
-
-
 def _resume_safe(key: str) -> bool:
   return key in RESUME_SAFE_KEYS or key.split(".")[0] in RESUME_SAFE_SECTIONS
 
@@ -117,8 +107,8 @@ def check_resume_config(config, workdir: str) -> list:
   sealed = any(checkpointing.intact_steps(os.path.join(workdir, d)) for d in ("checkpoints", "best"))
   if not (os.path.isfile(path) and sealed):
     return []
-  stored = _flat(json.loads(json.dumps(load_config(workdir).to_dict(), default=str)))
-  new = _flat(json.loads(json.dumps(config.to_dict(), default=str)))
+  stored = flat_dict(json.loads(json.dumps(load_config(workdir).to_dict(), default=str)))
+  new = flat_dict(json.loads(json.dumps(config.to_dict(), default=str)))
   changed = [(k, stored.get(k), new.get(k)) for k in sorted(set(stored) | set(new)) if stored.get(k) != new.get(k)]
   refused = [c for c in changed if not _resume_safe(c[0])]
   if refused:

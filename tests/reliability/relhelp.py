@@ -156,3 +156,16 @@ def copy_of(tmp_path):
     shutil.copytree(workdir, dst)
     return dst
   return copy
+
+
+def _unshare_ok() -> bool:
+  """Can this process make a user + mount namespace (for read-only bind mounts and small tmpfs disks)?"""
+  if not shutil.which("unshare"):
+    return False
+  probe = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "sh", "-c",
+                          "d=$(mktemp -d) && mount -t tmpfs -o size=1m none $d && umount $d && rmdir $d"],
+                         capture_output=True)
+  return probe.returncode == 0
+
+
+UNSHARE = _unshare_ok()

@@ -10,22 +10,12 @@ import sys
 import jax
 import pytest
 
-from relhelp import ROOT, assert_same_state, env, make_config, train_cmd
+from relhelp import ROOT, UNSHARE, assert_same_state, env, make_config, train_cmd
 from flexloc_jax import models
 from flexloc_jax.runtime import checkpointing
 from flexloc_jax.train import preflight, trainer
 
 
-def _unshare_ok() -> bool:
-  if not shutil.which("unshare"):
-    return False
-  probe = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "sh", "-c",
-                          "d=$(mktemp -d) && mount -t tmpfs -o size=1m none $d && umount $d && rmdir $d"],
-                         capture_output=True)
-  return probe.returncode == 0
-
-
-UNSHARE = _unshare_ok()
 
 
 @pytest.mark.skipif(not UNSHARE, reason="needs unshare (user + mount namespace) to mount a small tmpfs")

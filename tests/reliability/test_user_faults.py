@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from relhelp import ROOT, env, make_config, train_cmd
+from relhelp import ROOT, UNSHARE, env, make_config, train_cmd
 from flexloc_jax.eval import evaluate, runs
 from flexloc_jax.runtime import checkpointing
 from flexloc_jax.validation import validate_config
@@ -32,16 +32,6 @@ def _one_line(proc) -> str:
   return lines[0]
 
 
-def _unshare_ok() -> bool:
-  if not shutil.which("unshare"):
-    return False
-  probe = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "sh", "-c",
-                          "d=$(mktemp -d) && mount -t tmpfs -o size=1m none $d && umount $d && rmdir $d"],
-                         capture_output=True)
-  return probe.returncode == 0
-
-
-UNSHARE = _unshare_ok()
 
 
 def test_bad_model_width_is_one_line_through_bin_summary_and_bin_train(tiny_root, tmp_path):
