@@ -97,6 +97,21 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   assert "JAX_COMPILATION_CACHE_DIR" in env  # the test session's cache (conftest), else OUT/.xla-cache
 
 
+def test_another_placement_gets_its_own_dataset_and_the_runs_name_it(tmp_path):
+  assert config_lib.get_config("none", "cpu").data.sim_placement == reproduce.DEFAULT_PLACEMENT
+  assert reproduce.dataset_root("cpu", "sectors") is None  # the config's data/synthetic-cpu
+  root = reproduce.dataset_root("cpu", "uniform")
+  assert root == os.path.join(reproduce.ROOT, "data", "synthetic-cpu-uniform")
+  assert reproduce.dataset_root("cpu", "uniform", "rel/dir") == os.path.abspath("rel/dir")
+  with pytest.raises(ValueError, match="--placement=rig: expected one of sectors, uniform"):
+    reproduce.dataset_root("cpu", "rig")
+  uniform = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early"], data_root=root,
+                                placement="uniform")[0].train_command()
+  assert "--config.data.sim_placement=uniform" in uniform and f"--config.data.root={root}" in uniform
+  default = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early"])[0].train_command()
+  assert not any("sim_placement" in a or "data.root" in a for a in default)
+
+
 def test_compare_and_spread():
   a = {"average": {"mean": 10.0, "std": 1.0}}
   b = {"average": {"mean": 20.0, "std": 2.0}}

@@ -33,14 +33,14 @@ import os
 import time
 from typing import Optional, Sequence
 
-from flexloc_jax.lab.reproduce.plan import (FULL_SEEDS, MOTIVATION_TRAIN_FRACTION, PLAN, ROOT, SIZES, STEPS, PlanRow,
-                                            Run, make_plan)
+from flexloc_jax.lab.reproduce.plan import (DEFAULT_PLACEMENT, FULL_SEEDS, MOTIVATION_TRAIN_FRACTION, PLAN, ROOT, SIZES,
+                                            STEPS, PlanRow, Run, dataset_root, make_plan)
 from flexloc_jax.lab.reproduce.report import (LABELS, PAPER, PAPER_SOURCE, _paper_pct, _verdict, collect, compare,
                                               mean_std, write_report)
 from flexloc_jax.lab.reproduce.runner import (LOG_NAME, SERIAL_XLA_FLAGS, STOP, _child, _fmt_s, child_env, execute,
                                               git_commit, log, run_all, run_finished)
 
-__all__ = ["FULL_SEEDS", "MOTIVATION_TRAIN_FRACTION", "PLAN", "ROOT", "SIZES", "STEPS", "PlanRow", "Run", "make_plan",
+__all__ = ["DEFAULT_PLACEMENT", "dataset_root", "FULL_SEEDS", "MOTIVATION_TRAIN_FRACTION", "PLAN", "ROOT", "SIZES", "STEPS", "PlanRow", "Run", "make_plan",
            "LABELS", "PAPER", "PAPER_SOURCE", "_paper_pct", "_verdict", "collect", "compare", "mean_std",
            "write_report", "LOG_NAME", "SERIAL_XLA_FLAGS", "STOP", "_child", "child_env", "execute", "git_commit",
            "run_all", "run_finished", "reproduce"]
@@ -49,25 +49,30 @@ __all__ = ["FULL_SEEDS", "MOTIVATION_TRAIN_FRACTION", "PLAN", "ROOT", "SIZES", "
 def reproduce(out: str, size: str = "cpu", seeds: Optional[int] = None, quick: bool = False,
               steps: Optional[int] = None, pretrain_steps: Optional[int] = None, variants: Sequence[str] = (),
               jobs: int = 1, report_only: bool = False, data_root: Optional[str] = None,
-              command: Optional[str] = None, steps_study: bool = False, studies: bool = False) -> dict:
+              command: Optional[str] = None, steps_study: bool = False, studies: bool = False,
+              placement: str = DEFAULT_PLACEMENT) -> dict:
   """Runs what is missing of the plan (unless `report_only`) and writes the report; returns its summary.
-  `studies`: also the beyond-the-paper studies (plan.STUDIES: their rows and the main rows' study evaluations)."""
+  `studies`: also the beyond-the-paper studies (plan.STUDIES: their rows and the main rows' study evaluations).
+  `placement`: the simulated benchmark's node placement; another than the default gets its own dataset root
+  (data/synthetic-<size>-<placement> unless `data_root`), since a root holds one placement."""
   t0 = time.time()
   out = os.path.abspath(out)
   seeds = (1 if quick else FULL_SEEDS) if seeds is None else seeds
   if jobs < 1:
     raise ValueError(f"--jobs={jobs}: expected >= 1")
-  data_root = os.path.abspath(data_root) if data_root else None
-  runs = make_plan(out, size, seeds, quick, steps, pretrain_steps, variants, data_root, steps_study, studies)
+  data_root = dataset_root(size, placement, data_root)
+  plan_args = dict(variants=variants, data_root=data_root, placement=placement)
+  runs = make_plan(out, size, seeds, quick, steps, pretrain_steps, steps_study=steps_study, studies=studies,
+                   **plan_args)
   # The report also covers the opt-in rows that an earlier --steps_study or --studies invocation finished.
   planned = {r.name for r in runs}
-  report_runs = runs + [r for r in make_plan(out, size, seeds, quick, steps, pretrain_steps, variants, data_root, True,
-                                             True)
+  report_runs = runs + [r for r in make_plan(out, size, seeds, quick, steps, pretrain_steps, steps_study=True,
+                                             studies=True, **plan_args)
                         if r.row.opt_in and r.name not in planned and run_finished(r)]
   os.makedirs(out, exist_ok=True)
   outcome = {"runs": {}, "data_wall_s": 0.0}
   if not report_only:
-    outcome = run_all(runs, out, jobs, size, data_root)
+    outcome = run_all(runs, out, jobs, size, data_root, placement)
   failed = sorted(n for n, r in outcome["runs"].items() if r.get("status") not in ("done", "interrupted", "not run"))
   interrupted = outcome.get("interrupted")
   executed = sorted(n for n, r in outcome["runs"].items() if not r.get("skipped"))

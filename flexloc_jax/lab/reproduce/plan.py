@@ -131,6 +131,7 @@ STEPS = {
     "paper": {"full": (100_000, 3000), "quick": (2000, 100)},
 }
 FULL_SEEDS = 3
+DEFAULT_PLACEMENT = "sectors"  # the config's data.sim_placement; runs on another one name it in their overrides
 VALIDATIONS = 10  # validations per run (model selection on the val views)
 
 
@@ -144,6 +145,7 @@ class Run:
   pretrain_steps: int
   data_root: Optional[str] = None
   studies: tuple = ()            # StudyEval passes beyond row.splits (--studies, main rows)
+  placement: str = "sectors"     # the simulated dataset's node placement (data.sim_placement)
 
   @property
   def name(self) -> str:
@@ -154,6 +156,8 @@ class Run:
     out = {"seed": self.seed, "train.num_steps": self.steps, "pretrain.steps": self.pretrain_steps}
     if self.data_root:
       out["data.root"] = self.data_root
+    if self.placement != DEFAULT_PLACEMENT:
+      out["data.sim_placement"] = self.placement
     # Every run of the reproduction shares one pretraining cache (files keyed by what they depend on, so the
     # variants of one seed pretrain each backbone once; train.pretrain_backbones).
     out["pretrain.cache_dir"] = os.path.join(os.path.dirname(os.path.dirname(self.workdir)), "pretrain-cache")
@@ -198,7 +202,8 @@ def _flag_value(v) -> str:
 
 def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int] = None,
               pretrain_steps: Optional[int] = None, variants: Sequence[str] = (),
-              data_root: Optional[str] = None, steps_study: bool = False, studies: bool = False) -> list:
+              data_root: Optional[str] = None, steps_study: bool = False, studies: bool = False,
+              placement: str = "sectors") -> list:
   """The runs of `PLAN` (restricted to the row names in `variants`, when given) for `seeds` seeds. Opt-in
   rows are included when `variants` names them, the training-length rows also with `steps_study`, the
   STUDIES rows with `studies`, which also gives the main rows' runs their `study_evals`."""
@@ -230,11 +235,22 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
     for seed in row_seeds:
       extra = study_evals(row.name, seed, quick) if studies and row.study == "main" else ()
       runs.append(Run(row, seed, os.path.join(out, "runs", f"{row.name}-seed{seed}"), size, steps * row.steps_factor,
-                      pretrain_steps, data_root, extra))
+                      pretrain_steps, data_root, extra, placement))
   # Seed-major: every experiment's first seed runs before any second seed, so an interrupted reproduction
   # already has one seed of everything (its report says which runs are missing).
   return sorted(runs, key=lambda r: r.seed)
 
+
+
+def dataset_root(size: str, placement: str, data_root: Optional[str] = None) -> Optional[str]:
+  """The runs' dataset root: `data_root` (absolute), else for a placement other than the default its own
+  data/synthetic-<size>-<placement> (a root holds one placement), else None (the config's data.root)."""
+  from flexloc_jax.sim.simulate import PLACEMENTS
+  if placement not in PLACEMENTS:
+    raise ValueError(f"--placement={placement}: expected one of {', '.join(PLACEMENTS)}")
+  if not data_root and placement != DEFAULT_PLACEMENT:
+    data_root = os.path.join(ROOT, "data", f"synthetic-{size}-{placement}")
+  return os.path.abspath(data_root) if data_root else None
 
 
 def _train_views(size: str) -> int:

@@ -407,7 +407,8 @@ def _header_section(size: str, planned: int, commit: dict, invocations: list, do
     cfg = done_runs[0]["config"]
     add(f"- Training steps per run: {', '.join(map(str, steps))}; batch {cfg.get('train', {}).get('batch_size')}; "
         f"pretraining steps per backbone: {', '.join(sorted({str(r['config'].get('pretrain', {}).get('steps')) for r in done_runs}))}; "
-        f"data `{cfg.get('data', {}).get('root')}`.")
+        f"data `{cfg.get('data', {}).get('root')}` (node placement "
+        f"`{cfg.get('data', {}).get('sim_placement', 'sectors')}`).")
   add("")
   return lines
 

@@ -215,13 +215,13 @@ def execute(run: Run, env: dict) -> dict:
   return rec | {"skipped": not ran}
 
 
-def prepare_data(size: str, data_root: Optional[str], env: dict) -> float:
+def prepare_data(size: str, data_root: Optional[str], env: dict, placement: str = "sectors") -> float:
   """Simulates (if absent) and caches the size's default dataset in a child process; its wall seconds."""
   code = ("import sys; from flexloc_jax import config; from flexloc_jax.train import trainer; "
           "c = config.get_config('none', sys.argv[1]); c.data.root = sys.argv[2] or c.data.root; "
-          "trainer.open_splits(c, trainer.resolve_data_root(c))")
+          "c.data.sim_placement = sys.argv[3]; trainer.open_splits(c, trainer.resolve_data_root(c))")
   t0 = time.time()
-  proc = subprocess.run([sys.executable, "-c", code, size, data_root or ""], cwd=ROOT, env=env,
+  proc = subprocess.run([sys.executable, "-c", code, size, data_root or "", placement], cwd=ROOT, env=env,
                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   if proc.returncode != 0:
     tail = [line for line in proc.stdout.splitlines() if line.strip()][-1:] or ["no output"]
@@ -236,7 +236,8 @@ def _fmt_s(seconds: float) -> str:
   return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
 
 
-def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", data_root: Optional[str] = None) -> dict:
+def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", data_root: Optional[str] = None,
+            placement: str = "sectors") -> dict:
   """Executes the runs not yet finished, `jobs` at a time, printing progress; {run name: record}."""
   env = child_env(out, jobs)
   STOP.signal = None
@@ -248,7 +249,7 @@ def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", dat
   if not todo:
     return {"runs": results, "data_wall_s": 0.0}
   log(f"reproduce: {len(todo)} of {len(runs)} runs to do, {jobs} at a time; data first")
-  data_wall = prepare_data(size, data_root, env)
+  data_wall = prepare_data(size, data_root, env, placement)
   log(f"reproduce: data ready ({_fmt_s(data_wall)})")
   t0 = time.time()
   lock = threading.Lock()
