@@ -6,6 +6,8 @@ import json
 import os
 from typing import Optional
 
+from flexloc_jax.runtime.figures import save_figure
+
 
 def read_metrics(path: str) -> dict:
   """{kind: {step: row}} of a metrics.jsonl. A resumed run appends the steps it redoes after its last
@@ -58,7 +60,4 @@ def write_training_curve(workdir: str, out: Optional[str] = None) -> Optional[st
   ax_err.set_ylabel("mean error (cm)")
   ax_err.legend(loc="best")
   fig.suptitle(f"Training curve: {os.path.basename(os.path.abspath(workdir))}")
-  fig.tight_layout()
-  fig.savefig(out, dpi=110)
-  plt.close(fig)
-  return out
+  return save_figure(fig, out)

@@ -14,6 +14,7 @@ import numpy as np
 from flexloc_jax import config as config_lib
 from flexloc_jax.eval.metrics import COVERAGE_CHI2, COVERAGE_P
 from flexloc_jax.models import summary
+from flexloc_jax.runtime.figures import save_figure
 
 
 def variant_label(config) -> str:
@@ -95,9 +96,7 @@ def write_cdf(out_dir: str, labelled_errors: Sequence[tuple]) -> None:
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7, loc="lower right")
   ax.set_title("CDF of frame errors")
-  fig.tight_layout()
-  fig.savefig(os.path.join(out_dir, "cdf.png"), dpi=110)
-  plt.close(fig)
+  save_figure(fig, os.path.join(out_dir, "cdf.png"))
 
 
 def write_trajectory(path: str, frames: dict, est: dict, view_id: int, view_name: str, title: str) -> None:
@@ -107,10 +106,7 @@ def write_trajectory(path: str, frames: dict, est: dict, view_id: int, view_name
 
 def write_trajectories(path: str, frames: dict, est: dict, views: Sequence[tuple], title: str) -> None:
   """trajectory.png: `trajectory_figure` saved to `path`."""
-  from matplotlib import pyplot as plt
-  fig = trajectory_figure(frames, est, views, title)
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  save_figure(trajectory_figure(frames, est, views, title), path, tight=False)
 
 
 # The most uncertainty ellipses drawn per view, evenly spaced over its frames (more hide the path).

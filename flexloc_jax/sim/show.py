@@ -22,6 +22,7 @@ import os
 
 import numpy as np
 
+from flexloc_jax.runtime.figures import save_figure
 from flexloc_jax.sim import scene as sim_scene
 from flexloc_jax.sim import sensors as sim_sensors
 
@@ -157,9 +158,4 @@ def show_frames(data_dir, view: str | None = None, frame: int = 0, out_png="fram
     ax.tick_params(labelsize=7)
   if top_down:
     _draw_map(fig.add_subplot(grid[:, 4]), fr)
-  fig.tight_layout()
-  out_png = os.fspath(out_png)
-  os.makedirs(os.path.dirname(os.path.abspath(out_png)), exist_ok=True)
-  fig.savefig(out_png, dpi=110)
-  plt.close(fig)
-  return out_png
+  return save_figure(fig, out_png)

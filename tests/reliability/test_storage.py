@@ -186,3 +186,32 @@ def test_killed_between_latest_and_best_write_rewrites_best(tiny_root, reference
   results = trainer.train_and_evaluate(cfg, workdir)
   assert "its best/ copy was not written" in capfd.readouterr().err
   assert checkpointing.intact_steps(best) == [best_step] and results["best_step"] == best_step
+
+
+def test_a_figure_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+  """save_figure: a PNG at the path and nothing else; a write that fails leaves the previous file as it was, no
+  temporary file, and the figure closed."""
+  import matplotlib
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt
+  from matplotlib.figure import Figure
+  from flexloc_jax.runtime.figures import save_figure
+  path = tmp_path / "sub" / "fig.png"
+  fig, ax = plt.subplots()
+  ax.plot([0, 1], [1, 0])
+  assert save_figure(fig, str(path)) == str(path)
+  assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and os.listdir(path.parent) == ["fig.png"]
+  assert not plt.fignum_exists(fig.number)
+  before = path.read_bytes()
+
+  def broken(self, fname, **kw):
+    with open(fname, "wb") as fh:
+      fh.write(b"\x89PNG half")
+    raise OSError(28, "No space left on device")
+
+  monkeypatch.setattr(Figure, "savefig", broken)
+  fig2, _ = plt.subplots()
+  with pytest.raises(OSError, match="No space left"):
+    save_figure(fig2, str(path))
+  assert path.read_bytes() == before and os.listdir(path.parent) == ["fig.png"]
+  assert not plt.fignum_exists(fig2.number)

@@ -14,6 +14,7 @@ from flexloc_jax import data as data_lib
 from flexloc_jax.lab.reproduce.studies import studies as study_report
 from flexloc_jax.lab.reproduce.plan import LABELS, PLAN, ROOT, Run
 from flexloc_jax.lab.reproduce.runner import LOG_NAME, _fmt_s, _read_json, _write_json, git_commit
+from flexloc_jax.runtime.figures import save_figure
 
 # ------------------------------------------------------------------------------------------ paper numbers
 
@@ -261,9 +262,7 @@ def write_cdf(path: str, rows: dict, names: Sequence[str]) -> dict:
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7, loc="lower right")
   ax.set_title("CDF of localization error, all methods")
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  save_figure(fig, path)
   return pooled
 
 
@@ -287,9 +286,7 @@ def write_table1_plot(path: str, aggs: dict, names: Sequence[str], views: Sequen
   ax.grid(alpha=0.3, axis="y")
   ax.legend(fontsize=7)
   ax.set_title("Zero-shot error on the unseen test views (Table I analogue)")
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  save_figure(fig, path)
 
 
 def _invocations(out: str) -> list:

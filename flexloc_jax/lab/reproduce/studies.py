@@ -27,6 +27,7 @@ from flexloc_jax.eval import metrics
 from flexloc_jax.lab.reproduce.plan import (LABELS, NODE_DROP_MODELS, PLACEMENT_VIEWS, PLAN, POSE_NOISE_MODELS, ROOT,
                                             STUDY_ROWS)
 from flexloc_jax.lab.reproduce.runner import _read_json
+from flexloc_jax.runtime.figures import save_figure
 
 FIGURES = {"pose_noise": "study_pose_noise.png", "node_drop": "study_node_drop.png",
            "placements": "study_placements.png", "interpolation": "study_interpolation.png"}
@@ -210,9 +211,7 @@ def _pose_noise_figure(path: str, study: dict) -> None:
     ax.set_ylim(bottom=0)
     ax.legend(fontsize=7)
   fig.suptitle("Pose error at test time")
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  save_figure(fig, path)
 
 
 # ------------------------------------------------------------------------------------------ node drop
@@ -274,9 +273,7 @@ def _node_drop_figure(path: str, study: dict) -> None:
   ax.grid(alpha=0.3, axis="y")
   ax.legend(fontsize=7)
   ax.set_title("A node missing at test time")
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  save_figure(fig, path)
 
 
 # ------------------------------------------------------------------------------------------ placements
@@ -555,7 +552,4 @@ def _finish(fig, ax, title: str, path: str) -> None:
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7)
   ax.set_title(title)
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  import matplotlib.pyplot as plt
-  plt.close(fig)
+  save_figure(fig, path)
