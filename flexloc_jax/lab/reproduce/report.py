@@ -415,7 +415,8 @@ ONE_VIEW_MIN_RATIO = 3.0         # the one-view model must degrade at least this
 EARLY_MIN_R2 = 0.5               # early fusion's unseen-view R^2: the benchmark is not at chance
 CONDCONV_MAX_OVER_SAME_VIEW = 1.3  # CondConv unseen / early same-view (the paper: 1.11)
 COVERAGE_1SIGMA = (0.55, 0.80)    # a main model's 1-sigma coverage on the unseen views: a learned uncertainty
-COVERAGE_2SIGMA = (0.85, 0.99)    # ... and its 2-sigma coverage (a 2-D Gaussian: 39% / 86% when exact)
+COVERAGE_2SIGMA = (0.85, 0.99)    # ... and its 2-sigma coverage (the 68.3% / 95.4% probability ellipses of
+                                  # eval/metrics.py: a calibrated model covers 68% / 95%)
 FLAT_MAX_PCT = 3.0                # converged: the last 30% of the steps improved the best val error by less
 
 
