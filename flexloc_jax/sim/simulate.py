@@ -329,6 +329,9 @@ def sample_views(preset: str = "cpu", seed: int = 0, placement: str = DEFAULT_PL
 
 @functools.lru_cache(maxsize=16)
 def _sample_views(preset: str, seed: int, placement: str, _placement_value) -> tuple:
+  # `_placement_value` (PLACEMENTS[placement], a frozen dataclass) is unused in the body: it is part of the
+  # cache key, so that a placement whose ranges were changed in this process (a calibration study editing
+  # PLACEMENTS) is sampled anew instead of returning the old ranges' views.
   p = get_preset(preset)
   get_placement(placement)
   views: list[ViewSpec] = []
