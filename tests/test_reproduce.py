@@ -99,6 +99,8 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
 
 def test_another_placement_gets_its_own_dataset_and_the_runs_name_it(tmp_path):
   assert config_lib.get_config("none", "cpu").data.sim_placement == reproduce.DEFAULT_PLACEMENT
+  from flexloc_jax.sim import simulate
+  assert simulate.DEFAULT_PLACEMENT == reproduce.DEFAULT_PLACEMENT
   assert reproduce.dataset_root("cpu", "sectors") is None  # the config's data/synthetic-cpu
   root = reproduce.dataset_root("cpu", "uniform")
   assert root == os.path.join(reproduce.ROOT, "data", "synthetic-cpu-uniform")

@@ -131,7 +131,9 @@ STEPS = {
     "paper": {"full": (100_000, 3000), "quick": (2000, 100)},
 }
 FULL_SEEDS = 3
-DEFAULT_PLACEMENT = "sectors"  # the config's data.sim_placement; runs on another one name it in their overrides
+# The config's data.sim_placement and the simulator's DEFAULT_PLACEMENT (imported by this module only lazily,
+# as it pulls in the simulator); runs on another placement name it in their overrides.
+DEFAULT_PLACEMENT = "sectors"
 VALIDATIONS = 10  # validations per run (model selection on the val views)
 
 
@@ -145,7 +147,7 @@ class Run:
   pretrain_steps: int
   data_root: Optional[str] = None
   studies: tuple = ()            # StudyEval passes beyond row.splits (--studies, main rows)
-  placement: str = "sectors"     # the simulated dataset's node placement (data.sim_placement)
+  placement: str = DEFAULT_PLACEMENT  # the simulated dataset's node placement (data.sim_placement)
 
   @property
   def name(self) -> str:
@@ -203,7 +205,7 @@ def _flag_value(v) -> str:
 def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int] = None,
               pretrain_steps: Optional[int] = None, variants: Sequence[str] = (),
               data_root: Optional[str] = None, steps_study: bool = False, studies: bool = False,
-              placement: str = "sectors") -> list:
+              placement: str = DEFAULT_PLACEMENT) -> list:
   """The runs of `PLAN` (restricted to the row names in `variants`, when given) for `seeds` seeds. Opt-in
   rows are included when `variants` names them, the training-length rows also with `steps_study`, the
   STUDIES rows with `studies`, which also gives the main rows' runs their `study_evals`."""

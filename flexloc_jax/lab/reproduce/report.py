@@ -12,7 +12,7 @@ import numpy as np
 
 from flexloc_jax import data as data_lib
 from flexloc_jax.lab.reproduce.studies import studies as study_report
-from flexloc_jax.lab.reproduce.plan import LABELS, PLAN, ROOT, Run
+from flexloc_jax.lab.reproduce.plan import DEFAULT_PLACEMENT, LABELS, PLAN, ROOT, Run
 from flexloc_jax.lab.reproduce.runner import LOG_NAME, _fmt_s, _read_json, _write_json, git_commit
 from flexloc_jax.runtime.figures import save_figure
 
@@ -405,7 +405,7 @@ def _header_section(size: str, planned: int, commit: dict, invocations: list, do
     add(f"- Training steps per run: {', '.join(map(str, steps))}; batch {cfg.get('train', {}).get('batch_size')}; "
         f"pretraining steps per backbone: {', '.join(sorted({str(r['config'].get('pretrain', {}).get('steps')) for r in done_runs}))}; "
         f"data `{cfg.get('data', {}).get('root')}` (node placement "
-        f"`{cfg.get('data', {}).get('sim_placement', 'sectors')}`).")
+        f"`{cfg.get('data', {}).get('sim_placement', DEFAULT_PLACEMENT)}`).")
   add("")
   return lines
 

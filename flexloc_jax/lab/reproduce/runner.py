@@ -14,7 +14,7 @@ import threading
 import time
 from typing import Optional, Sequence
 
-from flexloc_jax.lab.reproduce.plan import ROOT, Run
+from flexloc_jax.lab.reproduce.plan import DEFAULT_PLACEMENT, ROOT, Run
 
 # Only `--` flags: XLA stops reading XLA_FLAGS at a bare token (`intra_op_parallelism_threads=1`, a TensorFlow
 # option that used to stand here, silently dropped the device-count flag after it).
@@ -215,7 +215,7 @@ def execute(run: Run, env: dict) -> dict:
   return rec | {"skipped": not ran}
 
 
-def prepare_data(size: str, data_root: Optional[str], env: dict, placement: str = "sectors") -> float:
+def prepare_data(size: str, data_root: Optional[str], env: dict, placement: str = DEFAULT_PLACEMENT) -> float:
   """Simulates (if absent) and caches the size's default dataset in a child process; its wall seconds."""
   code = ("import sys; from flexloc_jax import config; from flexloc_jax.train import trainer; "
           "c = config.get_config('none', sys.argv[1]); c.data.root = sys.argv[2] or c.data.root; "
@@ -237,7 +237,7 @@ def _fmt_s(seconds: float) -> str:
 
 
 def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", data_root: Optional[str] = None,
-            placement: str = "sectors") -> dict:
+            placement: str = DEFAULT_PLACEMENT) -> dict:
   """Executes the runs not yet finished, `jobs` at a time, printing progress; {run name: record}."""
   env = child_env(out, jobs)
   STOP.signal = None
