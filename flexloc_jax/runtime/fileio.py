@@ -1,7 +1,8 @@
 """Small file-system helpers shared by the data writers, the cache builder, checkpointing and the trainer:
-fsync of a directory, an atomic text write, and flock(2) locks."""
+fsync of a directory, atomic writes through a temporary sibling, and flock(2) locks."""
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import os
@@ -22,15 +23,15 @@ def fsync_dir(path: str) -> None:
     os.close(fd)
 
 
-def write_text_atomic(path: str, text: str) -> None:
-  """Writes `path` through a temporary sibling, fsync and rename: a reader (or a crash) sees the old file or the
-  new one, never a part. The temporary file is removed when the write fails (a full disk)."""
+@contextlib.contextmanager
+def replacing(path: str):
+  """Yields a temporary sibling of `path` to write; when the block succeeds it is renamed onto `path` (and the
+  directory fsynced), so a reader or a crash sees the old file or the new one, never a part. When the block
+  fails the temporary file is removed and the old file kept; an OSError (a full disk) comes out as one line
+  naming `path` (`path_error`)."""
   tmp = os.path.join(os.path.dirname(path) or ".", f".{os.path.basename(path)}.tmp-{os.getpid()}")
   try:
-    with open(tmp, "w") as fh:
-      fh.write(text)
-      fh.flush()
-      os.fsync(fh.fileno())
+    yield tmp
     os.replace(tmp, path)
   except BaseException as e:
     try:
@@ -41,6 +42,14 @@ def write_text_atomic(path: str, text: str) -> None:
       raise path_error(e, path, "cannot be written") from None
     raise
   fsync_dir(os.path.dirname(path) or ".")
+
+
+def write_text_atomic(path: str, text: str) -> None:
+  """Writes `path` through a temporary sibling, fsync and rename (`replacing`)."""
+  with replacing(path) as tmp, open(tmp, "w") as fh:
+    fh.write(text)
+    fh.flush()
+    os.fsync(fh.fileno())
 
 
 def path_error(e: OSError, path: str, what: str) -> OSError:
