@@ -366,6 +366,18 @@ def test_late_fusion_evaluates_with_its_kalman_filter(trained):
   assert run["frame"]["view_average_cm"] == pytest.approx(np.mean(list(results["test_per_view"].values())), rel=1e-5)
   assert run["kalman"]["view_average_cm"] == pytest.approx(
       np.mean(list(results["test_kalman_per_view"].values())), rel=1e-5)
+  # Its observers weighted on val (bin/evaluate --calibrate, as bin/train does): the evaluation and the trainer's
+  # test pass apply the same weights, and give the same numbers again.
+  cal = evaluate.calibrate_workdir(workdir)
+  assert os.path.exists(os.path.join(workdir, "calibration.json")) and cal["step"] == doc["runs"][0]["step"]
+  weighted = evaluate.evaluate([workdir], with_summary=False, subsets=False)
+  assert weighted["runs"][0]["calibration"] == cal
+  val = trainer.open_splits(cfg, data, ("val",))["val"]
+  results = evaluate.test_checkpoint(model, cfg, workdir, test, variables, jit_eval_step(model), None, val_split=val,
+                                     step_for=lambda c: jit_eval_step(model, calibration=c))
+  run = weighted["runs"][0]["estimators"]
+  for key, name in (("test_per_view", "frame"), ("test_kalman_per_view", "kalman")):
+    assert run[name]["view_average_cm"] == pytest.approx(np.mean(list(results[key].values())), rel=1e-5)
 
 
 @pytest.mark.slow
@@ -381,7 +393,10 @@ def test_late_fusion_trains_and_evaluates(tiny_root, tmp_path):
   workdir = str(base / "late")
   results = trainer.train_and_evaluate(cfg, workdir)
   assert np.isfinite(results["test"]["mean_dist_cm"]) and np.isfinite(results["test_kalman"]["mean_dist_cm"])
+  with open(os.path.join(workdir, "calibration.json")) as fh:  # the observers' weights, fitted on val
+    assert json.load(fh)["step"] == results["best_step"]
   doc = evaluate.evaluate([workdir], with_summary=False)
+  assert doc["runs"][0]["calibration"]["step"] == results["best_step"]
   out = os.path.join(workdir, "eval")
   for name in OUTPUTS:
     if name != "summary.json":

@@ -90,11 +90,12 @@ def model_for_platforms(model, model_config, platforms: Optional[Sequence[str]] 
   return type(model)(dataclasses.replace(model.spec, cnn_conv=cnn_conv, resnet_conv=resnet_conv))
 
 
-def export_forward(model, variables, data_config, platforms: Optional[Sequence[str]] = None) -> jax.export.Exported:
-  """The eval step of `model` with `variables` as constants, exported with a symbolic batch dimension; for
-  `platforms` (default: jax's default backend). Pass `model_for_platforms(model, ...)` when the platforms
-  are not the ones the model was built for."""
-  step = make_eval_step(model)
+def export_forward(model, variables, data_config, platforms: Optional[Sequence[str]] = None,
+                   calibration: Optional[dict] = None) -> jax.export.Exported:
+  """The eval step of `model` with `variables` (and a late-fusion run's observer weights, `calibration`) as
+  constants, exported with a symbolic batch dimension; for `platforms` (default: jax's default backend). Pass
+  `model_for_platforms(model, ...)` when the platforms are not the ones the model was built for."""
+  step = make_eval_step(model, calibration)
   names = input_names(model.spec.modalities)
   keep = np.ones(len(model.spec.modalities), bool)  # the subset is the caller's modality_mask
 
@@ -111,7 +112,7 @@ def _shape(shape) -> list:
 
 
 def sidecar(exported: jax.export.Exported, model, config, artifact: bytes, artifact_name: str,
-            workdir: str = "", step: Optional[int] = None) -> dict:
+            workdir: str = "", step: Optional[int] = None, calibration: Optional[dict] = None) -> dict:
   """The JSON sidecar's document (module docstring) of `model` built from `config`."""
   names = input_names(model.spec.modalities)
   leaf = jax.tree_util.tree_unflatten(exported.out_tree, range(len(exported.out_avals)))  # {name: leaf index}
@@ -134,6 +135,8 @@ def sidecar(exported: jax.export.Exported, model, config, artifact: bytes, artif
                  "init_vel_var_cm2_s2": kalman.INIT_VEL_VAR_CM2_S2,
                  "model": "constant velocity, state [x, z, vx, vz]; see flexloc_jax/eval/kalman.py"},
       "headline": model.HEADLINE,
+      # Late fusion's observer weights, fitted on val (eval/calibration.py), already applied to the outputs.
+      "calibration": calibration,
   }
 
 
@@ -158,12 +161,13 @@ def _check_out(out: str) -> str:
 
 
 def export_model(model, variables, config, out: str, platforms: Optional[Sequence[str]] = None,
-                 workdir: str = "", step: Optional[int] = None) -> dict:
+                 workdir: str = "", step: Optional[int] = None, calibration: Optional[dict] = None) -> dict:
   """Exports `model` with `variables` to `out` and `out`.json (both renamed into place); returns the sidecar."""
   out = _check_out(out)
-  exported = export_forward(model_for_platforms(model, config.model, platforms), variables, config.data, platforms)
+  exported = export_forward(model_for_platforms(model, config.model, platforms), variables, config.data, platforms,
+                            calibration)
   artifact = bytes(exported.serialize())
-  doc = sidecar(exported, model, config, artifact, os.path.basename(out), workdir, step)
+  doc = sidecar(exported, model, config, artifact, os.path.basename(out), workdir, step, calibration)
   tmps = []
   try:
     tmps.append((_write_atomically(out, artifact), out))
@@ -182,7 +186,7 @@ def export_workdir(workdir: str, out: str, platforms: Optional[Sequence[str]] = 
   """Exports the workdir's best (else latest) checkpoint to `out` and `out`.json; returns the sidecar."""
   _check_out(out)  # before the restore: a wrong --out is said at once
   run = runs.load_run(workdir)
-  return export_model(run.model, run.variables, run.config, out, platforms, run.workdir, run.step)
+  return export_model(run.model, run.variables, run.config, out, platforms, run.workdir, run.step, run.calibration)
 
 
 def load_export(path: str) -> tuple[jax.export.Exported, dict]:

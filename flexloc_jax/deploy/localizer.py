@@ -99,10 +99,11 @@ class Localizer:
   # ---------------------------------------------------------------------------------------------- building
 
   @classmethod
-  def from_model(cls, model, variables, data_config, **kw) -> "Localizer":
-    """A model object and its variables (models.build_model / init_variables or a restored run)."""
+  def from_model(cls, model, variables, data_config, calibration: Optional[dict] = None, **kw) -> "Localizer":
+    """A model object and its variables (models.build_model / init_variables or a restored run), and a late-fusion
+    run's observer weights (`Run.calibration`, eval/calibration.py)."""
     from flexloc_jax.eval.predict import make_eval_step
-    step = make_eval_step(model)
+    step = make_eval_step(model, calibration)
     keep = np.ones(len(model.spec.modalities), bool)
     return cls(lambda v, inputs: step(v, inputs, keep), variables, pipeline.preprocess_config(data_config), **kw)
 
@@ -111,7 +112,7 @@ class Localizer:
     """The best (else latest) checkpoint of a bin/train workdir (eval/runs.py `load_run`)."""
     from flexloc_jax.eval import runs
     run = runs.load_run(workdir)
-    return cls.from_model(run.model, run.variables, run.config.data, source=run.workdir, **kw)
+    return cls.from_model(run.model, run.variables, run.config.data, run.calibration, source=run.workdir, **kw)
 
   @classmethod
   def from_export(cls, path: str, **kw) -> "Localizer":

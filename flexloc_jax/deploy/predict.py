@@ -222,7 +222,7 @@ def _stream(run, rec: Recording, fixed, fixed_name: str, batch_size: int, smooth
             sink: "_Sink", progress: bool) -> tuple[dict, list]:
   """The pass (module docstring, stage 2) -> (the kept columns, the views [(name, rot, pos_cm)], the sink)."""
   batches = _Batches(rec, batch_size, fixed)
-  eval_step = jit_eval_step(run.model)
+  eval_step = jit_eval_step(run.model, calibration=run.calibration)
   keep = jnp.ones(len(batches.modalities), bool)
   known = pipeline._known_views(rec.path, len(rec.info.node_ids)) if fixed is None else []
   grouper, views, names = pipeline._ViewGrouper(), [], []

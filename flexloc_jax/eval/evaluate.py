@@ -33,11 +33,11 @@ from typing import Optional, Sequence
 import numpy as np
 
 from flexloc_jax import pose_noise
-from flexloc_jax.eval import kalman, metrics, report
+from flexloc_jax.eval import calibration, kalman, metrics, report
 from flexloc_jax.eval.predict import POSES, jit_eval_step, modality_subsets, predict
 from flexloc_jax.data.subsets import train_view_frames
 from flexloc_jax.eval.runs import CHECKPOINTS, EVAL_SPLITS, Run, check_same_variant, load_run, open_eval_split
-from flexloc_jax.runtime import checkpointing
+from flexloc_jax.runtime import checkpointing, sharding
 from flexloc_jax.runtime.log import log
 
 
@@ -56,7 +56,11 @@ def _evaluate_run(run: Run, split_data, subsets, batch_size: int, pose: str, smo
                   pose_error=None, dropped_node=None):
   """One run over every subset -> (frames, {subset: {estimator: per_view_stats}}, {subset: frames without
   input}, the 'all' subset's estimates). `pose_error` / `dropped_node`: as `predict.predict`'s."""
-  frames, outs = predict(jit_eval_step(run.model), run.variables, split_data, batch_size, subsets=subsets,
+  if run.calibration is not None and abs(run.calibration["std_acc_cm_s2"] - std_acc) > 1e-6 * std_acc:
+    log(f"evaluate: {run.workdir}: its observer weights were fitted for the filter's std_acc "
+        f"{run.calibration['std_acc_cm_s2']:.1f} cm/s^2, evaluated at {std_acc:.1f}")
+  frames, outs = predict(jit_eval_step(run.model, calibration=run.calibration), run.variables, split_data,
+                         batch_size, subsets=subsets,
                          pose=pose, pose_error=pose_error, dropped_node=dropped_node)
   stats, no_input, est_all = {}, {}, None
   for name, _ in subsets:
@@ -98,7 +102,8 @@ def _document(runs, run_docs, subset_stats, subset_no_input, subsets, split, spl
       "headline": model.HEADLINE,
       "estimators": estimators_doc,
       "runs": [{"label": r["label"], "workdir": r["run"].workdir, "seed": r["seed"], "step": r["step"],
-                "checkpoint": r["checkpoint"], "val_mean_dist_cm": r["val"], "estimators": r["stats"]}
+                "checkpoint": r["checkpoint"], "val_mean_dist_cm": r["val"], "estimators": r["stats"],
+                **({"calibration": r["run"].calibration} if calibration.needs_calibration(model) else {})}
                for r in run_docs],
       "aggregate": {e: metrics.aggregate([s[e] for s in per_run_stats]) for e in estimator_names},
       "modality_subsets": {
@@ -253,7 +258,39 @@ def constant_baseline(config, data_root: Optional[str], frames: dict, view_names
   return metrics.aggregate([stats])
 
 
-def test_checkpoint(model, config, workdir: str, split, template_variables, eval_step, mesh) -> dict:
+def fit_calibration(model, config, workdir: str, variables, step: int, val_split, eval_step, mesh=None) -> dict:
+  """Fits late fusion's observer weights (eval/calibration.py) on the uncalibrated `eval_step`'s predictions of
+  `val_split`, writes `<workdir>/calibration.json` for checkpoint `step` (process 0) and returns them as
+  `Run.calibration`."""
+  frames, outs = predict(eval_step, variables, val_split, int(config.train.eval_batch_size), mesh=mesh)
+  modalities = tuple(config.data.modalities)
+  doc = calibration.fit(frames, outs["all"], modalities)
+  if sharding.is_primary():
+    calibration.write(workdir, doc, step)
+  before, after = doc["val"]["before"], doc["val"]["after"]
+  log(f"calibration (checkpoint step {step}, {doc['val_frames']} val frames): observer covariance factors " +
+      ", ".join(f"{m} {x:.3g}" for m, x in doc["observer_cov_scale"].items()) +
+      f", filter x{doc['kalman_obs_cov_scale']:.3g}; val per frame {before['frame']['mean_cm']:.2f} -> "
+      f"{after['frame']['mean_cm']:.2f} cm, Kalman {before['kalman']['mean_cm']:.2f} -> "
+      f"{after['kalman']['mean_cm']:.2f} cm (1-sigma coverage {100 * before['kalman']['coverage_1sigma']:.0f}% -> "
+      f"{100 * after['kalman']['coverage_1sigma']:.0f}%)")
+  return calibration.loaded(doc, modalities, step)
+
+
+def calibrate_workdir(workdir: str, data_root: Optional[str] = None, cache_dir: Optional[str] = None,
+                      checkpoint: str = "best") -> dict:
+  """bin/evaluate --calibrate: fits a late-fusion workdir's observer weights on its val views for its `checkpoint`
+  and writes calibration.json (what bin/train does after training)."""
+  run = load_run(workdir, checkpoint)
+  if not calibration.needs_calibration(run.model):
+    raise ValueError(f"--calibrate: {run.workdir} is a {report.variant_label(run.config)} model, whose one "
+                     "per-frame Gaussian needs no observer weights; only late fusion's observers are calibrated")
+  val = open_eval_split(run.config, "val", data_root, cache_dir)
+  return fit_calibration(run.model, run.config, run.workdir, run.variables, run.step, val, jit_eval_step(run.model))
+
+
+def test_checkpoint(model, config, workdir: str, split, template_variables, eval_step, mesh, val_split=None,
+                    step_for=None) -> dict:
   """bin/train's final stage: the best (else latest) checkpoint on the test split -> results.json entries.
 
   Keys `best_step`, `test` (mean_dist_cm, median_dist_cm, median_mse, frames), `test_per_view` (mean error per
@@ -261,12 +298,16 @@ def test_checkpoint(model, config, workdir: str, split, template_variables, eval
   any node / per node, as bin/evaluate's report); for a model whose headline is its Kalman filter (late
   fusion) also `test_kalman` and `test_kalman_per_view`. Empty when there is no checkpoint.
   `template_variables` fixes the structure and the shardings to restore into; `eval_step` is the trainer's
-  (`jit_eval_step` over `mesh`), so every process gets every prediction.
+  (`jit_eval_step` over `mesh`), so every process gets every prediction. A late-fusion model's observer weights
+  are fitted on `val_split` first (`fit_calibration`), and the test uses `step_for(calibration)`, the
+  trainer's eval step with them applied.
   """
   try:
     variables, meta, step = checkpointing.restore_model(workdir, template_variables)
   except FileNotFoundError:
     return {}
+  if calibration.needs_calibration(model) and val_split is not None and step_for is not None:
+    eval_step = step_for(fit_calibration(model, config, workdir, variables, step, val_split, eval_step, mesh))
   frames, outs = predict(eval_step, variables, split, int(config.train.eval_batch_size), mesh=mesh)
   est = estimates(model, frames, outs["all"], False, kalman.DEFAULT_STD_ACC_CM_S2)
   results = {"best_step": int(step)}

@@ -22,6 +22,7 @@ import numpy as np
 from flexloc_jax import models, pose_noise
 from flexloc_jax.data import MODALITY_LABELS, pipeline
 from flexloc_jax.data.batch import FRAME_KEYS, POSE_KEYS, host_inputs
+from flexloc_jax.eval.calibration import apply as calibrated
 from flexloc_jax.runtime import sharding
 
 POSES = ("true", "rolled")
@@ -38,11 +39,12 @@ def modality_subsets(modalities: Sequence[str]) -> list:
   return out
 
 
-def make_eval_step(model):
+def make_eval_step(model, calibration: Optional[dict] = None):
   """`eval_step(variables, batch, keep (M,) bool) -> dict`: 'mean' (B, 2), 'cov' (B, 2, 2) of the per-frame
   global Gaussian in cm, 'has_input' (B,), and the filter's observations 'obs_mean' (B, K, 2), 'obs_cov'
   (B, K, 2, 2), 'obs_mask' (B, K). The model runs in its spec's compute dtype (`models.compute_variables`
-  casts the params); the outputs are float32."""
+  casts the params); the outputs are float32. `calibration`: a late-fusion run's observer weights
+  (eval/calibration.py; `Run.calibration`), applied to the outputs."""
   spec = model.spec
 
   def eval_step(variables, batch, keep):
@@ -51,16 +53,17 @@ def make_eval_step(model):
     outputs = model.apply(models.compute_variables(variables, spec), inputs, batch["pose7"], mask, train=False)
     mean, cov = model.global_gaussian(outputs, batch, mask)
     obs_mean, obs_cov, obs_mask = model.observations(outputs, batch, mask)
-    return {"mean": mean, "cov": cov, "has_input": jnp.any(mask, axis=(1, 2)), "obs_mean": obs_mean,
-            "obs_cov": obs_cov, "obs_mask": obs_mask}
+    out = {"mean": mean, "cov": cov, "has_input": jnp.any(mask, axis=(1, 2)), "obs_mean": obs_mean,
+           "obs_cov": obs_cov, "obs_mask": obs_mask}
+    return out if calibration is None else calibrated(out, calibration, mask.shape[1])
 
   return eval_step
 
 
-def jit_eval_step(model, variables_sharding=None, batch_sharding=None):
+def jit_eval_step(model, variables_sharding=None, batch_sharding=None, calibration: Optional[dict] = None):
   """`make_eval_step` jitted: plainly (host batches to the default device), or over `batch_sharding`'s mesh
   with the outputs replicated, so every process has them all."""
-  step = make_eval_step(model)
+  step = make_eval_step(model, calibration)
   if batch_sharding is None:
     return jax.jit(step)
   repl = sharding.replicated(batch_sharding.mesh)

@@ -13,7 +13,9 @@ from flexloc_jax.config import flat_dict, load_config
 from flexloc_jax import models
 from flexloc_jax.data import SPLITS
 from flexloc_jax.data.subsets import SubsetSplit, train_view_frames
+from flexloc_jax.eval import calibration
 from flexloc_jax.runtime import checkpointing
+from flexloc_jax.runtime.log import log
 from flexloc_jax.train import preflight
 from flexloc_jax.validation import validate_config
 
@@ -32,6 +34,8 @@ class Run:
   step: int
   meta: dict
   checkpoint: str = "best"  # the directory the variables came from: 'best' or 'latest'
+  # Late fusion's observer weights for this checkpoint (eval/calibration.py `read`); None: unweighted product.
+  calibration: Optional[dict] = None
 
   @property
   def seed(self) -> int:
@@ -56,7 +60,13 @@ def load_run(workdir: str, checkpoint: str = "best") -> Run:
   if checkpoint not in CHECKPOINTS:
     raise ValueError(f"--checkpoint={checkpoint}: expected one of {', '.join(CHECKPOINTS)}")
   variables, meta, step, kind = checkpointing.read_model(workdir, abstract, which=checkpoint)
-  return Run(workdir, config, model, variables, int(step), dict(meta or {}), kind)
+  cal = None
+  if calibration.needs_calibration(model):
+    cal = calibration.read(workdir, int(step), tuple(config.data.modalities))
+    if cal is None:
+      log(f"{workdir}: no {calibration.FILENAME} for checkpoint step {step}: its observers are fused unweighted "
+          f"(bin/train fits the weights on val; bin/evaluate --calibrate fits them for this checkpoint)")
+  return Run(workdir, config, model, variables, int(step), dict(meta or {}), kind, cal)
 
 
 _SAME_VARIANT_IGNORED = ("seed", "data.root", "data.cache_dir", "data.simulate_if_missing", "data.sim_seed",

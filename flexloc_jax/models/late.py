@@ -115,6 +115,8 @@ class LateFusion(nn.Module):
   # The model interface the trainer and the evaluation use (as flexloc.FlexLoc's); no parameters involved.
 
   HEADLINE = "kalman"  # The late-fusion baseline's own number is its Kalman filter over time.
+  # The evaluation fuses the observers, so their weights are fitted on the val views (eval/calibration.py).
+  CALIBRATED_OBSERVERS = True
   FRAME_ESTIMATOR = "static product-of-Gaussians fusion of the (node, modality) observers, per frame"
   KALMAN_ESTIMATOR = "multi-observation constant-velocity Kalman filter over all available (node, modality) observers"
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -40,7 +41,7 @@ from flexloc_jax.data import SPLITS, pipeline
 from flexloc_jax.data.batch import host_inputs
 from flexloc_jax.data.subsets import restrict_train_split
 from flexloc_jax.eval import evaluate, metrics
-from flexloc_jax.eval.predict import predict
+from flexloc_jax.eval.predict import jit_eval_step, predict
 from flexloc_jax.models import weights
 from flexloc_jax.runtime import checkpointing, interrupt, sharding
 from flexloc_jax.runtime.fileio import write_text_atomic
@@ -69,7 +70,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     loop.resume()
     train_time = loop.train()
     stop.message = "during the final test; training is complete and checkpointed (rerun to redo the test)"
-    return _test(config, workdir, run, loop, splits["test"], ckpts, train_time)
+    return _test(config, workdir, run, loop, splits, ckpts, train_time)
 
 
 # ------------------------------------------------------------------------------------------ 0. preflight
@@ -318,16 +319,19 @@ class _Loop:
 # ------------------------------------------------------------------------------------------ 5. test
 
 
-def _test(config, workdir: str, run: setup.Setup, loop: _Loop, test_split, ckpts, train_time: float) -> dict:
-  """The best checkpoint on the test views -> results.json (written by process 0)."""
+def _test(config, workdir: str, run: setup.Setup, loop: _Loop, splits: dict, ckpts, train_time: float) -> dict:
+  """The best checkpoint on the test views -> results.json (written by process 0); a late-fusion model's observer
+  weights are fitted on the val views first (calibration.json)."""
   t = config.train
   steps = int(sharding.to_host(loop.state.step))
   results = {"workdir": workdir, "steps": steps, "train_time_s": train_time,
              "samples_per_s": (steps - loop.start) * t.batch_size / max(train_time, 1e-9),
              "train_step_compilations": int(run.train_step._cache_size())}
   if ckpts.best_step() is not None or ckpts.latest_step() is not None:
-    results.update(evaluate.test_checkpoint(run.model, config, workdir, test_split, loop.state.model_variables(),
-                                            run.eval_step, run.mesh))
+    step_for = functools.partial(jit_eval_step, run.model, run.state_sharding.model_variables(), run.batch_sharding)
+    results.update(evaluate.test_checkpoint(run.model, config, workdir, splits["test"],
+                                            loop.state.model_variables(), run.eval_step, run.mesh,
+                                            val_split=splits["val"], step_for=lambda cal: step_for(calibration=cal)))
   ckpts.close()
   if sharding.is_primary():  # one writer: several processes writing at once interleave into corrupt JSON
     write_text_atomic(os.path.join(workdir, "results.json"), json.dumps(results, indent=2))
