@@ -506,7 +506,8 @@ def _table1_section(aggs: dict, main: Sequence[str], views: Sequence[str]) -> li
   add("## Table I analogue: zero-shot error on the unseen test views")
   add("")
   add("Mean localization error (cm) per test view, mean ± std over seeds; average = mean of the per-view means. "
-      "Late fusion is its Kalman-filtered estimate, the others the per-frame estimate. Our test views are "
+      "Late fusion is its Kalman-filtered estimate, its observers weighted by their val error (calibration.json), "
+      "the others the per-frame estimate. Our test views are "
       "synthetic and not the paper's views, so only the averages compare across the two tables.")
   add("")
   add("| model | seeds | " + " | ".join(views) + " | average | R² | 1σ / 2σ coverage | paper average |")

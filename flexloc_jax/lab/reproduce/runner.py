@@ -71,6 +71,8 @@ def eval_finished(run: Run, split: str) -> bool:
     return False
   try:
     evaluated = doc["runs"][0]
+    if doc.get("headline") == "kalman" and not evaluated.get("calibration"):
+      return False  # late fusion evaluated before its observers were weighted on val
     if evaluated.get("checkpoint") == "best" and res.get("best_step") is not None:
       return int(evaluated["step"]) == int(res["best_step"])
   except (KeyError, IndexError, TypeError, ValueError):
