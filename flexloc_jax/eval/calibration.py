@@ -65,11 +65,10 @@ def apply(out: dict, cal: dict, num_nodes: int) -> dict:
 
 
 def _fuse(mean, cov, avail, factors):
-  """numpy product of Gaussians with per-observer covariance factors (K,) -> (F, 2), (F, 2, 2)."""
-  cov = np.where(avail[..., None, None], cov * factors[None, :, None, None], np.eye(2))
-  prec = np.linalg.inv(cov) * avail[..., None, None]
-  fused_cov = np.linalg.inv(np.sum(prec, 1))
-  return np.einsum("fij,fj->fi", fused_cov, np.einsum("fkij,fkj->fi", prec, mean)), fused_cov
+  """The per-frame product (late.fuse_static) with per-observer covariance factors (K,) -> (F, 2), (F, 2, 2)."""
+  fused, fused_cov = fuse_static(jnp.asarray(mean, jnp.float32),
+                                 jnp.asarray(cov * factors[None, :, None, None], jnp.float32), jnp.asarray(avail))
+  return np.asarray(fused, np.float64), np.asarray(fused_cov, np.float64)
 
 
 def _maha2(mean, cov, target):
