@@ -97,6 +97,28 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   assert "JAX_COMPILATION_CACHE_DIR" in env  # the test session's cache (conftest), else OUT/.xla-cache
 
 
+def test_a_late_workdir_without_calibration_for_its_best_step_is_evaluated_with_calibrate(tmp_path):
+  """A late-fusion run trained before bin/train wrote calibration.json (or one fitted for another checkpoint) gets
+  bin/evaluate --calibrate, and its earlier evaluation is not taken as finished; other models never do."""
+  from flexloc_jax.lab.reproduce import runner
+  late, early = (next(r for r in reproduce.make_plan(str(tmp_path), "tiny", 1, quick=False) if r.row.name == n)
+                 for n in ("late", "early"))
+  for run in (late, early):
+    os.makedirs(run.workdir)
+    json.dump({"best_step": 6, "steps": 6, "test": {}}, open(os.path.join(run.workdir, "results.json"), "w"))
+    os.makedirs(run.eval_dir("test"))
+    json.dump({"headline": "frame", "runs": [{"checkpoint": "best", "step": 6}]},
+              open(os.path.join(run.eval_dir("test"), "report.json"), "w"))
+  assert runner.calibration_missing(late) and not runner.calibration_missing(early)
+  assert not runner.eval_finished(late, "test") and runner.eval_finished(early, "test")
+  for step, missing in ((5, True), (6, False)):
+    json.dump({"step": step}, open(os.path.join(late.workdir, "calibration.json"), "w"))
+    assert runner.calibration_missing(late) == missing
+  json.dump({"headline": "kalman", "runs": [{"checkpoint": "best", "step": 6, "calibration": {"step": 6}}]},
+            open(os.path.join(late.eval_dir("test"), "report.json"), "w"))
+  assert runner.eval_finished(late, "test")
+
+
 def test_another_placement_gets_its_own_dataset_and_the_runs_name_it(tmp_path):
   assert config_lib.get_config("none", "cpu").data.sim_placement == reproduce.DEFAULT_PLACEMENT
   from flexloc_jax.sim import simulate

@@ -71,11 +71,6 @@ def _fuse(mean, cov, avail, factors):
   return np.asarray(fused, np.float64), np.asarray(fused_cov, np.float64)
 
 
-def _maha2(mean, cov, target):
-  d = target - mean
-  return np.einsum("fi,fij,fj->f", d, np.linalg.inv(cov), d)
-
-
 def _summary(mean, cov, target) -> dict:
   """Mean error (cm), 1-/2-sigma coverage and NLL of Gaussians against the truth (metrics.frame_metrics)."""
   m = metrics.frame_metrics(mean, cov, target)
@@ -120,34 +115,28 @@ def fit(frames: dict, out: dict, modalities: Sequence[str], std_acc: float = kal
     if not changed:
       break
   # 2. The common scale of the per-frame product.
-  factors = np.tile(w, num_nodes)
-  fused, fused_cov = _fuse(mean, cov, avail, factors)
-  c = float(np.mean(_maha2(fused, fused_cov, target)) / 2.0)
-  w_scaled = c * w
+  fused, fused_cov = _fuse(mean, cov, avail, np.tile(w, num_nodes))
+  c = float(np.mean(metrics.frame_metrics(fused, fused_cov, target)["maha2"]) / 2.0)
+  factors = np.tile(c * w, num_nodes)                                 # (K,) the per-frame factors c * w_m
+
   # 3. The filter's observation factor, by the filter's val NLL.
-  def filtered(g):
-    fm, fc = kalman.filter_by_view(mean, cov * (g * np.tile(w_scaled, num_nodes))[None, :, None, None], avail,
-                                   sub["view"], sub["frame"], sub["timestamp"], std_acc)
+  def filtered(obs_factors):
+    fm, fc = kalman.filter_by_view(mean, cov * obs_factors[None, :, None, None], avail, sub["view"], sub["frame"],
+                                   sub["timestamp"], std_acc)
     return fm.astype(np.float64), fc.astype(np.float64)
 
-  nlls = []
-  for g in FILTER_GRID:
-    fm, fc = filtered(g)
-    nlls.append(float(np.mean(metrics.frame_metrics(fm, fc, target)["nll"])))
+  nlls = [float(np.mean(metrics.frame_metrics(*filtered(g * factors), target)["nll"])) for g in FILTER_GRID]
   g = FILTER_GRID[int(np.argmin(nlls))]
-
-  raw_fused, raw_cov = _fuse(mean, cov, avail, np.ones(mean.shape[1]))
-  raw_fm, raw_fc = kalman.filter_by_view(mean, cov, avail, sub["view"], sub["frame"], sub["timestamp"], std_acc)
-  cal_fused, cal_cov = _fuse(mean, cov, avail, np.tile(w_scaled, num_nodes))
-  cal_fm, cal_fc = filtered(g)
+  unweighted = np.ones(mean.shape[1])
   return {
-      "observer_cov_scale": {mod: float(x) for mod, x in zip(modalities, w_scaled)},
+      "observer_cov_scale": {mod: float(x) for mod, x in zip(modalities, c * w)},
       "kalman_obs_cov_scale": float(g),
       "std_acc_cm_s2": float(std_acc),
       "val_frames": int(rows.sum()),
-      "val": {"before": {"frame": _summary(raw_fused, raw_cov, target),
-                         "kalman": _summary(raw_fm.astype(np.float64), raw_fc.astype(np.float64), target)},
-              "after": {"frame": _summary(cal_fused, cal_cov, target), "kalman": _summary(cal_fm, cal_fc, target)}},
+      "val": {"before": {"frame": _summary(*_fuse(mean, cov, avail, unweighted), target),
+                         "kalman": _summary(*filtered(unweighted), target)},
+              "after": {"frame": _summary(*_fuse(mean, cov, avail, factors), target),
+                        "kalman": _summary(*filtered(g * factors), target)}},
   }
 
 
@@ -173,18 +162,14 @@ def read(workdir: str, step: int, modalities: Sequence[str]) -> Optional[dict]:
       doc = json.load(fh)
     if doc.get("format") != FORMAT:
       raise ValueError(f"format {doc.get('format')!r}, expected {FORMAT!r}")
-    scale = doc["observer_cov_scale"]
-    if sorted(scale) != sorted(modalities):
-      raise ValueError(f"modalities {sorted(scale)}, expected {sorted(modalities)}")
-    values = [float(scale[m]) for m in modalities] + [float(doc["kalman_obs_cov_scale"])]
-    if not all(math.isfinite(v) and v > 0 for v in values):
+    if sorted(doc["observer_cov_scale"]) != sorted(modalities):
+      raise ValueError(f"modalities {sorted(doc['observer_cov_scale'])}, expected {sorted(modalities)}")
+    cal = loaded(doc, modalities, int(doc["step"]))
+    if not all(math.isfinite(v) and v > 0 for v in cal["observer_cov_scale"] + (cal["kalman_obs_cov_scale"],)):
       raise ValueError("scales must be finite and positive")
   except (ValueError, KeyError, TypeError) as e:
     raise ValueError(f"{path}: not a calibration file ({e}); delete it, or refit with bin/evaluate --calibrate") from None
-  if int(doc.get("step", -1)) != int(step):
-    return None
-  return {"observer_cov_scale": tuple(values[:-1]), "kalman_obs_cov_scale": values[-1],
-          "std_acc_cm_s2": float(doc.get("std_acc_cm_s2", kalman.DEFAULT_STD_ACC_CM_S2)), "step": int(step)}
+  return cal if cal["step"] == int(step) else None
 
 
 def loaded(doc: dict, modalities: Sequence[str], step: int) -> dict:

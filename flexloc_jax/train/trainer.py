@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -328,10 +327,12 @@ def _test(config, workdir: str, run: setup.Setup, loop: _Loop, splits: dict, ckp
              "samples_per_s": (steps - loop.start) * t.batch_size / max(train_time, 1e-9),
              "train_step_compilations": int(run.train_step._cache_size())}
   if ckpts.best_step() is not None or ckpts.latest_step() is not None:
-    step_for = functools.partial(jit_eval_step, run.model, run.state_sharding.model_variables(), run.batch_sharding)
+    def step_for(cal):  # the trainer's eval step, over the same shardings, with late fusion's observer weights
+      return jit_eval_step(run.model, run.state_sharding.model_variables(), run.batch_sharding, cal)
+
     results.update(evaluate.test_checkpoint(run.model, config, workdir, splits["test"],
                                             loop.state.model_variables(), run.eval_step, run.mesh,
-                                            val_split=splits["val"], step_for=lambda cal: step_for(calibration=cal)))
+                                            val_split=splits["val"], step_for=step_for))
   ckpts.close()
   if sharding.is_primary():  # one writer: several processes writing at once interleave into corrupt JSON
     write_text_atomic(os.path.join(workdir, "results.json"), json.dumps(results, indent=2))

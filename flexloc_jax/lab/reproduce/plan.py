@@ -3,7 +3,6 @@ which turns them into the runs of one invocation."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 from typing import Optional, Sequence
@@ -187,24 +186,11 @@ class Run:
     """bin/evaluate of a split of row.splits, or of a study evaluation named `split`."""
     base = [sys.executable, os.path.join(ROOT, "bin", "evaluate"), f"--workdir={self.workdir}",
             f"--out={self.eval_dir(split)}"]
-    if self.row.config == "late" and not self.calibrated():
-      base.append("--calibrate")  # a workdir trained before bin/train weighted late fusion's observers on val
     study = next((e for e in self.studies if e.name == split), None)
     if study is not None:
       return base + ["--split=test", "--nosubsets", "--nosummary"] + study.flags()
     return (base + [f"--split={split}"]
             + ([] if self.row.subsets else ["--nosubsets"]) + ([] if self.has_summary(split) else ["--nosummary"]))
-
-  def calibrated(self) -> bool:
-    """Whether the workdir's calibration.json (eval/calibration.py) is for its final best checkpoint."""
-    docs = []
-    for name in ("calibration.json", "results.json"):
-      try:
-        with open(os.path.join(self.workdir, name)) as fh:
-          docs.append(json.load(fh))
-      except (OSError, ValueError):
-        return False
-    return docs[0].get("step") is not None and docs[0].get("step") == docs[1].get("best_step")
 
   def has_summary(self, split: str) -> bool:
     """Params and MACs depend on the variant's config alone: the overhead table needs them once per main row,

@@ -71,13 +71,22 @@ def eval_finished(run: Run, split: str) -> bool:
     return False
   try:
     evaluated = doc["runs"][0]
-    if doc.get("headline") == "kalman" and not evaluated.get("calibration"):
+    if run.row.config == "late" and not evaluated.get("calibration"):
       return False  # late fusion evaluated before its observers were weighted on val
     if evaluated.get("checkpoint") == "best" and res.get("best_step") is not None:
       return int(evaluated["step"]) == int(res["best_step"])
   except (KeyError, IndexError, TypeError, ValueError):
     pass
   return os.path.getmtime(report) >= os.path.getmtime(results)
+
+
+def calibration_missing(run: Run) -> bool:
+  """A late-fusion workdir without a calibration.json (eval/calibration.py) for its final best checkpoint: trained
+  before bin/train weighted late fusion's observers on val, so its evaluation fits them first (--calibrate)."""
+  if run.row.config != "late":
+    return False
+  cal, res = (_read_json(os.path.join(run.workdir, n)) for n in ("calibration.json", "results.json"))
+  return not (cal and res and cal.get("step") is not None and cal.get("step") == res.get("best_step"))
 
 
 def run_finished(run: Run) -> bool:
@@ -198,7 +207,7 @@ def execute(run: Run, env: dict) -> dict:
     if eval_finished(run, split):
       continue
     ran = True
-    cmd = run.eval_command(split)
+    cmd = run.eval_command(split) + (["--calibrate"] if calibration_missing(run) else [])
     rec.setdefault("eval_commands", {})[split] = shlex.join(cmd)
     rc, wall = _child(cmd, os.path.join(run.workdir, f"evaluate-{split}.log"), env)
     rec["eval_wall_s"] += wall
