@@ -70,7 +70,13 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN}
   assert len(full) == sum(per_row.values()) and per_row["condconv"] == 3 and per_row["early-1view"] == 1
   plan_steps, plan_pre = reproduce.STEPS["cpu"]["full"]
-  assert all(r.steps == plan_steps * (3 if r.row.name.endswith("-3x") else 1) for r in full)
+  slow = {"late", "both"}  # the slow learners: more of the budget
+  assert all(r.steps == round(plan_steps * (3 if r.row.name.endswith("-3x") else 1) *
+                              (reproduce.SLOW_STEPS_SCALE if r.row.name in slow else 1)) for r in full)
+  assert {r.row.name for r in full if r.row.steps_scale != 1} == slow and reproduce.SLOW_STEPS_SCALE > 1
+  # seed-major, and within a seed the longest runs first
+  assert [r.seed for r in full] == sorted(r.seed for r in full)
+  assert all(a.steps >= b.steps for a, b in zip(full, full[1:]) if a.seed == b.seed)
   assert all(r.pretrain_steps == plan_pre for r in full)
   quick = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, steps=7, variants=["cln", "cln-3x"])
   assert [(r.name, r.steps) for r in quick] == [("cln-seed0", 7)]  # --quick leaves the 3x rows out

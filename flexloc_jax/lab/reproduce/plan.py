@@ -28,15 +28,21 @@ class PlanRow:
   opt_in: bool = False           # run only with --steps_study (a steps row) or --studies (a STUDIES row), or
                                  # when named in --variants; the report still includes its finished runs
   quick: bool = True             # --quick keeps this row (False: a row whose code another quick row covers)
+  steps_scale: float = 1.0       # a slow learner's share of the plan's steps (every mode, --steps included):
+                                 # the budget goes where the val curve had not flattened (docs/FINDINGS.md)
 
+
+# Late fusion and CondConv + CLN were still improving on val over the last 30% of the steps, in every seed,
+# when every row had the plan's steps (docs/FINDINGS.md).
+SLOW_STEPS_SCALE = 1.5
 
 PLAN = (
     # Table I, the CDF and the overhead table: every variant with the paper's training recipe.
     PlanRow("early", "early", "main"),
     PlanRow("condconv", "condconv", "main", subsets=True),
     PlanRow("cln", "cln", "main"),
-    PlanRow("late", "late", "main"),
-    PlanRow("both", "both", "main"),
+    PlanRow("late", "late", "main", steps_scale=SLOW_STEPS_SCALE),
+    PlanRow("both", "both", "main", steps_scale=SLOW_STEPS_SCALE),
     PlanRow("pose_token", "pose_token", "main"),
     PlanRow("cross_attention", "cross_attention", "main"),
     # Modality dropout: condconv (keep prob 0.5 in "condconv") against keep prob 1.0 (no dropout).
@@ -236,11 +242,13 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
     row_seeds = {"all": range(seeds), "one": (0,), "two": range(min(2, seeds))}[row.seeds]
     for seed in row_seeds:
       extra = study_evals(row.name, seed, quick) if studies and row.study == "main" else ()
-      runs.append(Run(row, seed, os.path.join(out, "runs", f"{row.name}-seed{seed}"), size, steps * row.steps_factor,
-                      pretrain_steps, data_root, extra, placement))
+      runs.append(Run(row, seed, os.path.join(out, "runs", f"{row.name}-seed{seed}"), size,
+                      max(1, round(steps * row.steps_factor * row.steps_scale)), pretrain_steps, data_root, extra,
+                      placement))
   # Seed-major: every experiment's first seed runs before any second seed, so an interrupted reproduction
-  # already has one seed of everything (its report says which runs are missing).
-  return sorted(runs, key=lambda r: r.seed)
+  # already has one seed of everything (its report says which runs are missing). Within a seed the longest
+  # runs start first, so that at --jobs=N the last runs to finish are short ones.
+  return sorted(runs, key=lambda r: (r.seed, -r.steps))
 
 
 
