@@ -23,7 +23,7 @@ class PlanRow:
   splits: tuple = ("test",)      # bin/evaluate splits ("heldout": the train frames the run held out)
   subsets: bool = False          # bin/evaluate also evaluates each modality subset (the dropout ablation's rows)
   select_last: bool = False      # validate only at the last step: the final checkpoint, no model selection
-  steps_factor: int = 1          # train this many times the plan's steps (pretraining unchanged); --quick
+  steps_factor: float = 1        # train this many times the plan's steps (pretraining unchanged); --quick
                                  # leaves such rows out (at the quick steps they would repeat another row)
   opt_in: bool = False           # run only with --steps_study (a steps row) or --studies (a STUDIES row), or
                                  # when named in --variants; the report still includes its finished runs
@@ -62,9 +62,12 @@ PLAN = (
     PlanRow("early-sameview", "early", "calibration", (("data.train_fraction", 0.8),), splits=("test", "heldout")),
     # Training length: early fusion and CLN at 3x the steps. At the plan's steps CLN had not separated from
     # early fusion; is it undertrained (CLN's pose pathway, two scalars per norm, learns slowly)?
-    # Opt-in (--steps_study): ~9 min a run on 2 cores (the two together 9m40s at --jobs=2, 2026-12-17).
+    # Opt-in (--steps_study).
     PlanRow("early-3x", "early", "steps", seeds="one", steps_factor=3, opt_in=True),
     PlanRow("cln-3x", "cln", "steps", seeds="one", steps_factor=3, opt_in=True),
+    # CondConv at late fusion's and CondConv + CLN's steps, every seed: does its comparison with them depend on
+    # the steps? Its val curve had flattened at the plan's steps, theirs had not.
+    PlanRow("condconv-1.5x", "condconv", "steps", steps_factor=SLOW_STEPS_SCALE, opt_in=True),
 )
 PLACEMENT_VIEWS = (1, 3, 6)
 # Beyond the paper (--studies), the rows they train: placements needed. Early fusion and CondConv trained on

@@ -181,23 +181,34 @@ def _agg(entry: dict, split: str = "test") -> dict:
           "headline": rs[0]["headline"], "seeds": len(rs)}
 
 
-def _training_length(rows: dict) -> dict:
-  """Seed 0 of `early`/`cln` against their 3x-steps rows: {rows: {name: test cm, steps, best steps}} ({} when
-  none has both)."""
+# The training-length rows (study "steps", opt-in): (the main row, its longer row).
+LONG_ROWS = (("early", "early-3x"), ("cln", "cln-3x"), ("condconv", "condconv-1.5x"))
+
+
+def _training_length(rows: dict, aggs: dict) -> dict:
+  """Each main row of LONG_ROWS against its longer row, over the seeds both finished: {rows: {name: long row,
+  seeds, steps, long steps, test view average (mean +- std) and selected steps of each}}; with CondConv's longer
+  row also its comparison with late fusion at its own steps (`condconv_long_vs_late`). {} when none has both."""
   out = {}
-  for name in ("early", "cln"):
-    short = [r for r in (rows.get(name) or {}).get("runs", []) if r["seed"] == 0]
-    long = (rows.get(f"{name}-3x") or {}).get("runs", [])
-    if short and long:
-      a, b = short[0], long[0]
-      out[name] = {"cm": a["splits"]["test"]["average"], "steps": a["steps"], "best_step": a["best_step"],
-                   "long_cm": b["splits"]["test"]["average"], "long_steps": b["steps"],
-                   "long_best_step": b["best_step"]}
+  for name, long_name in LONG_ROWS:
+    short = {r["seed"]: r for r in (rows.get(name) or {}).get("runs", [])}
+    long = {r["seed"]: r for r in (rows.get(long_name) or {}).get("runs", [])}
+    seeds = sorted(set(short) & set(long))
+    if not seeds:
+      continue
+    a, b = [short[k] for k in seeds], [long[k] for k in seeds]
+    out[name] = {"long_row": long_name, "seeds": seeds, "steps": a[0]["steps"], "long_steps": b[0]["steps"],
+                 "cm": mean_std([r["splits"]["test"]["average"] for r in a]),
+                 "long_cm": mean_std([r["splits"]["test"]["average"] for r in b]),
+                 "best_steps": [r["best_step"] for r in a], "long_best_steps": [r["best_step"] for r in b]}
   if not out:
     return {}
   doc = {"rows": out}
-  if len(out) == 2:
-    doc["cln_vs_early_pct"] = 100.0 * (out["early"]["long_cm"] - out["cln"]["long_cm"]) / out["early"]["long_cm"]
+  if "early" in out and "cln" in out:
+    e, c = out["early"]["long_cm"]["mean"], out["cln"]["long_cm"]["mean"]
+    doc["cln_vs_early_pct"] = 100.0 * (e - c) / e
+  if "condconv" in out and aggs.get("late"):
+    doc["condconv_long_vs_late"] = compare(_agg(rows["condconv-1.5x"]), aggs["late"])
   return doc
 
 
@@ -330,7 +341,7 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
   claim_rows = claims(rows, aggs, comparisons, motivation)
   overhead = _overhead(rows, main)
   pretraining = _pretraining(aggs)
-  training_length = _training_length(rows)
+  training_length = _training_length(rows, aggs)
   study_doc, study_lines = study_report(
       out, rows, lambda entry, seeds: _agg({"runs": [r for r in entry["runs"] if seeds is None or r["seed"] in seeds]}),
       studies)
@@ -687,27 +698,34 @@ def _pretraining_section(aggs: dict, done_runs: list, pretraining: dict) -> list
 
 
 def _training_length_section(training_length: dict) -> list:
-  """Seed 0 of early fusion and CLN at the plan's steps and at 3x (nothing when those runs are absent)."""
+  """The main rows against their longer rows (nothing when those runs are absent)."""
   if not training_length:
     return []
   lines = []
   add = lines.append
   add("## Training length")
   add("")
-  add("Seed 0 of early fusion and CLN at the plan's steps and at 3x the steps (pretraining unchanged). View-average "
-      "error (cm) on the unseen test views of the checkpoint selected on the validation views; its step in "
-      "brackets. A model whose selected step stays early has stopped transferring to new placements.")
+  add("Main rows at the plan's steps against the same model trained longer (pretraining unchanged), over the seeds "
+      "both finished. View-average error (cm) on the unseen test views of the checkpoint selected on the "
+      "validation views, mean ± std over those seeds; the selected steps in brackets. A model whose selected step "
+      "stays early has stopped transferring to new placements.")
   add("")
-  add("| model | plan's steps | 3x steps | change |")
-  add("|---|---|---|---|")
+  add("| model | seeds | plan's steps | longer | longer is better by |")
+  add("|---|---|---|---|---|")
   for name, t in training_length["rows"].items():
-    add(f"| {LABELS[name]} | {t['cm']:.2f} (step {t['best_step']} of {t['steps']}) | "
-        f"{t['long_cm']:.2f} (step {t['long_best_step']} of {t['long_steps']}) | "
-        f"{_pct(100.0 * (t['cm'] - t['long_cm']) / t['cm'])} better |")
+    steps = lambda xs: ", ".join(str(x) for x in xs)
+    add(f"| {LABELS[name]} | {len(t['seeds'])} | {_fmt(t['cm'])} (steps {steps(t['best_steps'])} of {t['steps']}) | "
+        f"{_fmt(t['long_cm'])} (steps {steps(t['long_best_steps'])} of {t['long_steps']}) | "
+        f"{_pct(100.0 * (t['cm']['mean'] - t['long_cm']['mean']) / t['cm']['mean'])} |")
   if "cln_vs_early_pct" in training_length:
     add("")
-    add(f"At 3x the steps CLN is {_pct(training_length['cln_vs_early_pct'])} better than early fusion (one seed; "
-        f"paper {_pct(_paper_pct('cln', 'early'))}).")
+    add(f"At 3x the steps CLN is {_pct(training_length['cln_vs_early_pct'])} better than early fusion "
+        f"(paper {_pct(_paper_pct('cln', 'early'))}).")
+  c = training_length.get("condconv_long_vs_late")
+  if c and c.get("available"):
+    add("")
+    add(f"At {training_length['rows']['condconv']['long_steps']} steps, late fusion's: "
+        + _verdict(c, "condconv", "late"))
   add("")
   return lines
 
