@@ -186,13 +186,14 @@ def test_coverage_convergence_claims_and_ablation_verdicts_are_computed():
 def test_training_length_pairs_seeds_and_compares_the_longer_condconv_with_late_fusion():
   from flexloc_jax.lab.reproduce import report
 
-  def run(seed, cm, steps, best):
-    split = {"views": {"test00": cm}, "average": cm, "p90": 2 * cm, "r2": 0.9, "coverage_1sigma": 0.7,
+  def run(seed, cm, steps, best, cov1=0.7):
+    split = {"views": {"test00": cm}, "average": cm, "p90": 2 * cm, "r2": 0.9, "coverage_1sigma": cov1,
              "coverage_2sigma": 0.95, "subsets": {}, "headline": "frame"}
-    return {"seed": seed, "steps": steps, "best_step": best, "splits": {"test": split}}
+    curve = [(steps // 2, cm + 10.0, None), (best, cm - 1.0, None), (steps, cm, None)]  # best val: cm - 1
+    return {"seed": seed, "steps": steps, "best_step": best, "splits": {"test": split}, "val_curve": curve}
 
   rows = {"condconv": {"runs": [run(0, 30.0, 700, 700), run(1, 34.0, 700, 630), run(2, 26.0, 700, 560)]},
-          "condconv-1.5x": {"runs": [run(0, 24.0, 1050, 1050), run(1, 26.0, 1050, 945)]},  # seed 2 missing
+          "condconv-1.5x": {"runs": [run(0, 24.0, 1050, 1050, 0.6), run(1, 26.0, 1050, 945, 0.7)]},  # no seed 2
           "late": {"runs": [run(0, 27.0, 1050, 1050), run(1, 29.0, 1050, 1050), run(2, 28.0, 1050, 945)]},
           "early": {"runs": [run(0, 70.0, 700, 420)]}}  # no longer row: left out
   aggs = {name: report._agg(entry) for name, entry in rows.items()}
@@ -203,10 +204,13 @@ def test_training_length_pairs_seeds_and_compares_the_longer_condconv_with_late_
   assert t["seeds"] == [0, 1] and t["best_steps"] == [700, 630] and t["long_best_steps"] == [1050, 945]
   assert t["cm"]["mean"] == pytest.approx(32.0) and t["long_cm"]["mean"] == pytest.approx(25.0)
   assert t["cm"]["std"] == pytest.approx(np.std([30.0, 34.0], ddof=1))
+  assert t["val_best_cm"]["mean"] == pytest.approx(31.0) and t["long_val_best_cm"]["mean"] == pytest.approx(24.0)
+  assert t["long_coverage_1sigma"]["mean"] == pytest.approx(0.65) and t["coverage_1sigma"]["mean"] == pytest.approx(0.7)
   c = doc["condconv_long_vs_late"]  # the longer row's seeds against all of late fusion's: 25 vs 28 cm
   assert c["improvement_pct"] == pytest.approx(100 * 3 / 28) and c["beyond_spread"] is True
   text = "\n".join(report._training_length_section(doc))
-  assert "| FlexLoc (CondConv) | 2 | 32.00" in text and "of 1050) | +21.9% |" in text
+  assert "| FlexLoc (CondConv) | 2 | 32.00" in text and "of 1050) | +21.9% | 31.00 ± 2.83 / 24.00 ± 1.41 |" in text
+  assert "| 70% / 95%; 65% / 95% |" in text
   assert "At 1050 steps, late fusion's: **FlexLoc (CondConv) vs Late fusion" in text
   assert report._training_length({"early": rows["early"]}, {}) == {}
 

@@ -187,8 +187,17 @@ LONG_ROWS = (("early", "early-3x"), ("cln", "cln-3x"), ("condconv", "condconv-1.
 
 def _training_length(rows: dict, aggs: dict) -> dict:
   """Each main row of LONG_ROWS against its longer row, over the seeds both finished: {rows: {name: long row,
-  seeds, steps, long steps, test view average (mean +- std) and selected steps of each}}; with CondConv's longer
-  row also its comparison with late fusion at its own steps (`condconv_long_vs_late`). {} when none has both."""
+  seeds, steps, long steps, and of each the test view average, R^2, 1-/2-sigma coverage and best validation error
+  (mean +- std; keys with a `long_` prefix for the longer row) and the selected steps}}; with CondConv's longer
+  row also its comparison with late fusion at its own steps (`condconv_long_vs_late`). {} when none has both.
+  The best validation error is what a choice between the two lengths may be made on; the test figures are not."""
+  def figures(runs: list, prefix: str) -> dict:
+    test = lambda key: mean_std([r["splits"]["test"].get(key) for r in runs])
+    best_val = [min(d for _, d, _ in r["val_curve"]) if r.get("val_curve") else None for r in runs]
+    return {prefix + "cm": test("average"), prefix + "r2": test("r2"),
+            prefix + "coverage_1sigma": test("coverage_1sigma"), prefix + "coverage_2sigma": test("coverage_2sigma"),
+            prefix + "val_best_cm": mean_std(best_val), prefix + "best_steps": [r["best_step"] for r in runs]}
+
   out = {}
   for name, long_name in LONG_ROWS:
     short = {r["seed"]: r for r in (rows.get(name) or {}).get("runs", [])}
@@ -198,9 +207,7 @@ def _training_length(rows: dict, aggs: dict) -> dict:
       continue
     a, b = [short[k] for k in seeds], [long[k] for k in seeds]
     out[name] = {"long_row": long_name, "seeds": seeds, "steps": a[0]["steps"], "long_steps": b[0]["steps"],
-                 "cm": mean_std([r["splits"]["test"]["average"] for r in a]),
-                 "long_cm": mean_std([r["splits"]["test"]["average"] for r in b]),
-                 "best_steps": [r["best_step"] for r in a], "long_best_steps": [r["best_step"] for r in b]}
+                 **figures(a, ""), **figures(b, "long_")}
   if not out:
     return {}
   doc = {"rows": out}
@@ -708,15 +715,20 @@ def _training_length_section(training_length: dict) -> list:
   add("Main rows at the plan's steps against the same model trained longer (pretraining unchanged), over the seeds "
       "both finished. View-average error (cm) on the unseen test views of the checkpoint selected on the "
       "validation views, mean ± std over those seeds; the selected steps in brackets. A model whose selected step "
-      "stays early has stopped transferring to new placements.")
+      "stays early has stopped transferring to new placements. Best val: the lowest validation error of each run "
+      "(the 4 val views), the figure on which a choice between the two lengths may be made.")
   add("")
-  add("| model | seeds | plan's steps | longer | longer is better by |")
-  add("|---|---|---|---|---|")
+  add("| model | seeds | plan's steps | longer | longer is better by | best val (cm): plan's / longer | "
+      "R²: plan's / longer | 1σ / 2σ coverage: plan's; longer |")
+  add("|---|---|---|---|---|---|---|---|")
   for name, t in training_length["rows"].items():
     steps = lambda xs: ", ".join(str(x) for x in xs)
+    cov = lambda p: f"{_share(t[p + 'coverage_1sigma']['mean'])} / {_share(t[p + 'coverage_2sigma']['mean'])}"
     add(f"| {LABELS[name]} | {len(t['seeds'])} | {_fmt(t['cm'])} (steps {steps(t['best_steps'])} of {t['steps']}) | "
         f"{_fmt(t['long_cm'])} (steps {steps(t['long_best_steps'])} of {t['long_steps']}) | "
-        f"{_pct(100.0 * (t['cm']['mean'] - t['long_cm']['mean']) / t['cm']['mean'])} |")
+        f"{_pct(100.0 * (t['cm']['mean'] - t['long_cm']['mean']) / t['cm']['mean'])} | "
+        f"{_fmt(t['val_best_cm'])} / {_fmt(t['long_val_best_cm'])} | {_fmt(t['r2'])} / {_fmt(t['long_r2'])} | "
+        f"{cov('')}; {cov('long_')} |")
   if "cln_vs_early_pct" in training_length:
     add("")
     add(f"At 3x the steps CLN is {_pct(training_length['cln_vs_early_pct'])} better than early fusion "
