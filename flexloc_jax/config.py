@@ -215,6 +215,10 @@ def _model(variant: str, size: str) -> ml_collections.ConfigDict:
   m.hyper_hidden = (64, 128)         # CondConv hypernetwork trunk widths (7 -> 64 -> 128).
   m.pose_expand_hidden = 16          # CLN PoseExpand hidden width (7 -> 16 -> 16 -> 2L).
   m.pose_context_tokens = 4          # cross_attention: tokens the pose is embedded into (the keys attended to).
+  # What the conditioning networks are given: 'pose' (each node's pose7) or 'node_id' (a fixed one-hot of the
+  # node's index in the pose's 7 slots, whatever the pose): a control that tells what a conditioned model
+  # takes from the pose as geometry from what it takes as which node is which.
+  m.pose_input = "pose"              # pose | node_id
   # Head.
   m.head_hidden = 0                  # Gaussian head hidden width (two distinct layers); 0 = token_dim.
   m.mean_scale_cm = 200.0            # Mean = (sigmoid - 0.5) * 2 * scale: predictions span +-200 cm.

@@ -141,6 +141,38 @@ def test_unconditioned_model_ignores_pose(tiny):
   np.testing.assert_allclose(m1, m2, atol=1e-6)
 
 
+def test_node_id_input_is_the_pose_model_given_one_hot_node_indices(tiny):
+  """model.pose_input='node_id': the same parameters as the pose model, the poses ignored, node k given e_k
+  (independently: the pose model applied to an explicit one-hot pose)."""
+  cfg, model, variables = tiny["condconv"]
+  cfg_id = config_lib.get_config("condconv", "tiny")
+  cfg_id.model.image_backbone, cfg_id.model.pose_input = "cnn", "node_id"
+  model_id = models.build_model(cfg_id)
+  inputs, pose, mask = _random_batch(cfg)
+  one_hot = np.zeros(pose.shape, np.float32)
+  for k in range(pose.shape[1]):
+    one_hot[:, k, k] = 1.0
+  m_id, c_id = _forward(model_id)(variables, inputs, pose, mask, jax.random.key(0))
+  m_id2, _ = _forward(model_id)(variables, inputs, pose + 1.0, mask, jax.random.key(0))
+  m_ref, c_ref = _forward(model)(variables, inputs, jnp.asarray(one_hot), mask, jax.random.key(0))
+  np.testing.assert_array_equal(m_id, m_id2)
+  np.testing.assert_allclose(m_id, m_ref, atol=1e-5)
+  np.testing.assert_allclose(c_id, c_ref, atol=1e-4)
+  m_pose, _ = _forward(model)(variables, inputs, pose, mask, jax.random.key(0))
+  assert not np.allclose(m_id, m_pose, atol=1e-3)
+
+
+@pytest.mark.parametrize("variant, value, match", [
+    ("condconv", "nope", r"config.model.pose_input: expected one of \('pose', 'node_id'\), got 'nope'"),
+    ("none", "node_id", r"config.model.pose_input: expected 'pose' for model.conditioning 'none'"),
+    ("late", "node_id", r"config.model.pose_input: expected 'pose' for model.conditioning 'none' and model.name 'late'")])
+def test_pose_input_is_checked(variant, value, match):
+  cfg = config_lib.get_config(variant, "tiny")
+  cfg.model.pose_input = value
+  with pytest.raises(ValueError, match=match):
+    models.ModelSpec.from_config(cfg)
+
+
 def test_forward_compiles_once(tiny):
   cfg, model, variables = tiny["condconv"]
 

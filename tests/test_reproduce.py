@@ -215,6 +215,37 @@ def test_training_length_pairs_seeds_and_compares_the_longer_condconv_with_late_
   assert report._training_length({"early": rows["early"]}, {}) == {}
 
 
+def test_identity_study_compares_node_identity_with_the_pose_over_the_node_id_seeds(tmp_path):
+  from flexloc_jax.lab.reproduce import report, studies
+
+  def run(seed, cm):
+    split = {"views": {"test00": cm}, "average": cm, "p90": 2 * cm, "r2": 0.5, "coverage_1sigma": 0.7,
+             "coverage_2sigma": 0.9, "subsets": {}, "headline": "frame",
+             "constant": {"average": 120.0, "r2": 0.0}}
+    return {"seed": seed, "splits": {"test": split}}
+
+  rows = {"early": {"runs": [run(0, 70.0), run(1, 74.0), run(2, 90.0)]},
+          "condconv": {"runs": [run(0, 28.0), run(1, 32.0), run(2, 10.0)]},
+          "condconv-nodeid": {"runs": [run(0, 31.0), run(1, 33.0)]}}  # seed 2 missing: seeds 0 and 1 only
+  aggs_of = lambda entry, seeds: report._agg({"runs": [r for r in entry["runs"] if seeds is None or r["seed"] in seeds]})
+  st = studies.identity_study(rows, aggs_of)
+  assert st["seeds"] == [0, 1]
+  assert st["models"]["early"]["average"]["mean"] == pytest.approx(72.0)
+  assert st["models"]["condconv"]["average"]["mean"] == pytest.approx(30.0)
+  # (72 - 32) / (72 - 30): node identity recovers 95% of the gain; the pose is 2 cm better, inside 1.41 + 2.83 cm.
+  assert st["identity_share_pct"] == pytest.approx(100 * 40 / 42)
+  pv = st["pose_vs_identity"]
+  assert pv["gap_cm"] == pytest.approx(2.0) and pv["beyond_spread"] is False
+  assert pv["spread_cm"] == pytest.approx(np.std([28.0, 32.0], ddof=1) + np.std([31.0, 33.0], ddof=1))
+  text = "\n".join(studies._identity_section(st))
+  assert "| CondConv, node identity | the node's one-hot index | 2 | 32.00 ± 1.41 |" in text
+  assert "| Constant (train mean) | | | 120.00 ± 0.00 | 0.00 ± 0.00 | |" in text and "recovers 95% of CondConv's gain" in text
+  assert "+2.00 cm of error in the poses' favour, inside the seed spread" in text
+  studies._identity_figure(str(tmp_path / "id.png"), st)
+  assert os.path.getsize(tmp_path / "id.png") > 1000
+  assert studies.identity_study({"early": rows["early"]}, aggs_of) == {}
+
+
 # ------------------------------------------------------------------------------------------ end to end
 
 
@@ -404,7 +435,7 @@ def test_studies_tables_and_figures_come_from_their_evaluations(tmp_path):
   out, data = str(tmp_path / "out"), str(tmp_path / "data")
   cmd = [sys.executable, os.path.join(ROOT, "bin", "reproduce"), "--size=tiny", "--seeds=1", "--steps=2",
          "--pretrain_steps=1", f"--out={out}", f"--data_root={data}", "--quick", "--studies", "--jobs=2",
-         "--variants=condconv,condconv-views1"]
+         "--variants=condconv,condconv-views1,condconv-nodeid"]
   res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=2400)  # a loaded machine: ~15 min
   assert res.returncode == 0, res.stderr[-3000:]
   doc = json.load(open(os.path.join(out, "report.json")))
@@ -441,8 +472,14 @@ def test_studies_tables_and_figures_come_from_their_evaluations(tmp_path):
     rows = [r for r in csv.DictReader(fh) if r["estimator"] == "frame"]
   for v, stats in st["interpolation"]["models"]["condconv"]["views"].items():
     assert stats["cm"]["mean"] == pytest.approx(np.mean([float(r["error_cm"]) for r in rows if r["view"] == v]))
-  for section in ("pose error", "placements needed", "a node missing", "interpolation against extrapolation"):
+  _, id_cm, id_r2 = headline("runs/condconv-nodeid-seed0/eval-test")
+  assert st["identity"]["models"]["condconv-nodeid"]["average"]["mean"] == pytest.approx(id_cm)
+  assert st["identity"]["models"]["condconv"]["average"]["mean"] == pytest.approx(base_cm)
+  cfg = json.load(open(os.path.join(out, "runs", "condconv-nodeid-seed0", "config.json")))
+  assert cfg["model"]["pose_input"] == "node_id"
+  for section in ("pose error", "placements needed", "a node missing", "the pose as geometry or as node identity",
+                  "interpolation against extrapolation"):
     assert f"## Beyond the paper: {section}" in text
-  assert text.count("| Constant (train mean") >= 4 + 1  # every study table, and Table I
+  assert text.count("| Constant (train mean") >= 5 + 1  # every study table, and Table I
   for name in studies.FIGURES.values():
     assert f"]({name})" in text and os.path.getsize(os.path.join(out, name)) > 1000

@@ -39,6 +39,15 @@ from flexloc_jax.nn.heads import GaussianHead
 from flexloc_jax.nn.transformer import TransformerEncoder
 
 
+def conditioning_input(spec: ModelSpec, pose7):
+  """What the conditioning networks are given (B, N, 7) in the compute dtype: the poses, or under
+  `spec.pose_input == 'node_id'` node k's one-hot index e_k in every sample, whatever the poses."""
+  if spec.pose_input == "node_id":
+    b, n = pose7.shape[:2]
+    return jnp.broadcast_to(jnp.eye(n, 7, dtype=spec.dtype), (b, n, 7))
+  return pose7.astype(spec.dtype)
+
+
 def check_inputs(spec: ModelSpec, inputs, pose7, modality_mask) -> None:
   """Shape checks at a model's entry: pose7 (B, N, 7), modality_mask (B, N, M), each input (B, N, ...)."""
   chex.assert_rank(pose7, 3)
@@ -76,7 +85,7 @@ class FlexLoc(nn.Module):
     s = self.spec
     check_inputs(s, inputs, pose7, modality_mask)
     b, n = pose7.shape[:2]
-    pose = pose7.reshape(b * n, 7).astype(s.dtype)                     # (B*N, 7) nodes folded into batch
+    pose = conditioning_input(s, pose7).reshape(b * n, 7)              # (B*N, 7) nodes folded into batch
     tokens, token_mask = [], []
     for mi, modality in enumerate(s.modalities):
       avail = modality_mask[:, :, mi].reshape(b * n)                    # (B*N,)

@@ -23,6 +23,8 @@ MODALITIES = ("camera", "depth", "audio", "radar")
 IMAGE_MODALITIES = ("camera", "depth")
 IMAGE_BACKBONES = ("resnet18", "cnn", "vit")
 CNN_NORMS = ("batch", "layer")
+POSE_INPUTS = ("pose", "node_id")  # config.model.pose_input
+POSE_DIM = 7  # pose7: [qx, qy, qz, qw, px, py, pz]
 COND_PREFIX = "cond_"  # Every pose network's module name starts with this (counted as conditioning params).
 COMPUTE_DTYPES = ("float32", "bfloat16")  # config.train.compute_dtype: the activations' dtype (params stay f32)
 
@@ -83,6 +85,7 @@ class ModelSpec:
   hyper_hidden: Sequence[int] = (64, 128)
   pose_expand_hidden: int = 16
   pose_context_tokens: int = 4  # cross_attention: the tokens a pose is embedded into (encoders.pose_tokens)
+  pose_input: str = "pose"      # what the conditioning sees: 'pose' (pose7) or 'node_id' (a one-hot node index)
   head_hidden: int = 256
   mean_scale_cm: float = 200.0
   cov_init_std_cm: float = 0.0
@@ -151,6 +154,13 @@ class ModelSpec:
     _check(m.name == "flexloc" or m.conditioning == "none", "model.conditioning",
            f"'none' for model.name {m.name!r} (pose conditioning is an option of the flexloc model)",
            m.conditioning)
+    pose_input = m.get("pose_input", "pose")
+    _check(pose_input in POSE_INPUTS, "model.pose_input", f"one of {POSE_INPUTS}", pose_input)
+    _check(pose_input == "pose" or m.conditioning != "none", "model.pose_input",
+           f"'pose' for model.conditioning 'none' and model.name {m.name!r} (no network is given the pose)",
+           pose_input)
+    _check(pose_input == "pose" or d.num_nodes <= POSE_DIM, "model.pose_input",
+           f"'pose' for {d.num_nodes} nodes (a node index is one-hot in the pose's {POSE_DIM} slots)", pose_input)
     unknown = set(d.modalities) - set(MODALITIES)
     if unknown:
       raise ValueError(f"config.data.modalities: unknown {sorted(unknown)} in {tuple(d.modalities)}; expected "
@@ -187,7 +197,7 @@ class ModelSpec:
                audio_window=m.audio_window, audio_hop=m.audio_hop, adapter_hidden=m.adapter_hidden,
                token_dim=m.token_dim, fusion=fusion, num_kernels=m.num_kernels, kernel_size=m.kernel_size,
                hyper_hidden=tuple(m.hyper_hidden), pose_expand_hidden=m.pose_expand_hidden,
-               pose_context_tokens=int(m.pose_context_tokens),
+               pose_context_tokens=int(m.pose_context_tokens), pose_input=pose_input,
                head_hidden=m.head_hidden or m.token_dim, mean_scale_cm=m.mean_scale_cm,
                cov_init_std_cm=float(m.cov_init_std_cm),
                late_mean_scale_cm=tuple(float(v) for v in m.late_mean_scale_cm),

@@ -17,7 +17,7 @@ class PlanRow:
   name: str                      # run name: workdirs OUT/runs/<name>-seed<k>
   config: str                    # config file under configs/
   study: str                     # main (Table I, CDF, overhead) | dropout | pretrain | motivation | steps |
-                                 # placements (a --studies row)
+                                 # placements | identity (--studies rows)
   overrides: tuple = ()          # ((config key, value), ...) beyond the size's defaults
   seeds: str = "all"             # "all": the --seeds seeds; "one": seed 0 only; "two": the first two of them
   splits: tuple = ("test",)      # bin/evaluate splits ("heldout": the train frames the run held out)
@@ -74,10 +74,14 @@ PLACEMENT_VIEWS = (1, 3, 6)
 # the first k train views (k in PLACEMENT_VIEWS; all of them is the main rows), 2 seeds, model selection on the
 # val views as in the main rows. A size's rows with k >= its train views are left out (tiny has 4).
 STUDY_ROWS = tuple(PlanRow(f"{m}-views{k}", m, "placements", (("data.train_views", tuple(range(k))),), seeds="two",
-                           opt_in=True, quick=k == 1) for m in ("early", "condconv") for k in PLACEMENT_VIEWS)
-# The --studies: their rows (PLAN, study "placements") and the extra bin/evaluate passes of the main rows'
-# runs (`study_evals`); "interpolation" reads the main rows' test predictions and needs neither.
-STUDIES = ("pose_noise", "node_drop", "placements", "interpolation")
+                           opt_in=True, quick=k == 1) for m in ("early", "condconv") for k in PLACEMENT_VIEWS) + (
+    # Pose as geometry or as node identity: CondConv given each node's one-hot index in place of its pose
+    # (model.pose_input), every seed, against the main condconv and early rows. Early fusion pools the tokens of
+    # all nodes alike; a conditioned model also learns which node a sensor belongs to.
+    PlanRow("condconv-nodeid", "condconv", "identity", (("model.pose_input", "node_id"),), opt_in=True),)
+# The --studies: their rows (STUDY_ROWS, studies "placements" and "identity") and the extra bin/evaluate passes
+# of the main rows' runs (`study_evals`); "interpolation" reads the main rows' test predictions and needs neither.
+STUDIES = ("pose_noise", "node_drop", "placements", "identity", "interpolation")
 POSE_NOISE_CM = (1, 5, 10, 25)     # test-time position noise, std per axis (cm)
 POSE_NOISE_DEG = (1, 2, 5, 10)     # test-time rotation noise, std per axis of the rotation vector (degrees)
 POSE_NOISE_MODELS = ("condconv", "cln", "both", "late")  # the models given poses (late: its known transform)

@@ -6,6 +6,8 @@ their REPORT.md sections and figures.
   node drop       eval-test-dropnode<k> (bin/evaluate --drop_node=K) against eval-test
   placements      the placements rows (early / condconv on the first k train views) and the main rows' seeds as
                   the all-views case
+  identity        the condconv-nodeid row (CondConv given one-hot node indices in place of the poses) against
+                  the condconv and early rows over the same seeds
   interpolation   each test view's pose distance to the nearest train view (views.json, the simulator's
                   pose_distance) against each main row's error on it (its eval-test/predictions.csv)
 
@@ -30,7 +32,8 @@ from flexloc_jax.lab.reproduce.runner import _read_json
 from flexloc_jax.runtime.figures import save_figure
 
 FIGURES = {"pose_noise": "study_pose_noise.png", "node_drop": "study_node_drop.png",
-           "placements": "study_placements.png", "interpolation": "study_interpolation.png"}
+           "placements": "study_placements.png", "identity": "study_identity.png",
+           "interpolation": "study_interpolation.png"}
 KINDS = {"position": ("cm", "position noise, std per axis (cm)"),
          "rotation": ("deg", "rotation noise, std per axis (degrees)")}
 
@@ -365,6 +368,100 @@ def _placements_figure(path: str, study: dict, train_views: Optional[int]) -> No
 # ------------------------------------------------------------------------------------------ interpolation
 
 
+# ------------------------------------------------------------------------------------------ node identity
+
+# The identity study's rows: (plan row, what its conditioning is given).
+IDENTITY_ROWS = (("early", "nothing (no pose)"), ("condconv-nodeid", "the node's one-hot index"),
+                 ("condconv", "the node's pose"))
+IDENTITY_LABELS = {"condconv-nodeid": "CondConv, node identity"}
+
+
+def identity_study(rows: dict, aggs_of) -> dict:
+  """Pose as geometry or as node identity: {seeds, models: {row: aggregate over those seeds},
+  identity_share_pct, pose_vs_identity} from the condconv-nodeid row and the condconv and early rows, over the
+  seeds the node-id row finished. `identity_share_pct`: the share of CondConv's gain over early fusion that
+  node identity alone recovers, (early - node id) / (early - condconv); `pose_vs_identity`: the pose's gain
+  over node identity (cm) against the seed spread (the sum of the two standard deviations). {} without
+  condconv-nodeid runs."""
+  entry = rows.get("condconv-nodeid")
+  if not entry or not entry["runs"]:
+    return {}
+  seeds = {r["seed"] for r in entry["runs"]}
+  models = {}
+  for name, _ in IDENTITY_ROWS:
+    e = rows.get(name)
+    a = aggs_of(e, seeds) if e and e["runs"] else None
+    if a:
+      models[name] = a
+  out = {"seeds": sorted(seeds), "models": models, "identity_share_pct": None, "pose_vs_identity": None}
+  avg = {k: m["average"] for k, m in models.items()}
+  if all(k in avg for k in ("early", "condconv", "condconv-nodeid")):
+    e, c, i = (avg[k]["mean"] for k in ("early", "condconv", "condconv-nodeid"))
+    out["identity_share_pct"] = 100.0 * (e - i) / (e - c) if e != c else None
+  if "condconv" in avg and "condconv-nodeid" in avg:
+    c, i = avg["condconv"], avg["condconv-nodeid"]
+    spread = None if c["std"] is None or i["std"] is None else c["std"] + i["std"]
+    out["pose_vs_identity"] = {"gap_cm": i["mean"] - c["mean"], "spread_cm": spread,
+                               "beyond_spread": None if spread is None else bool(abs(i["mean"] - c["mean"]) > spread)}
+  return out
+
+
+def _identity_section(study: dict) -> list:
+  if not study:
+    return []
+  n = len(study["seeds"])
+  lines = ["## Beyond the paper: the pose as geometry or as node identity", "",
+           "CondConv given, in place of each node's pose, the node's one-hot index (model.pose_input='node_id': "
+           "the same network, whose conditioning then knows which node a sensor belongs to and nothing of where "
+           "that node stands), against CondConv given the poses and early fusion, which pools the tokens of all "
+           f"nodes alike. View-average error (cm) on the unseen test views, mean ± std over the {n} seed(s) the "
+           "node-identity row finished (R² over all test frames).", "",
+           f"![node identity]({FIGURES['identity']})", "",
+           "| model | its conditioning is given | seeds | view average (cm) | R² | 1σ / 2σ coverage |",
+           "|---|---|---|---|---|---|"]
+  const = None
+  for name, given in IDENTITY_ROWS:
+    a = study["models"].get(name)
+    if not a:
+      continue
+    const = const or a.get("constant")
+    cov = "n/a" if a["coverage_1sigma"]["mean"] is None else (
+        f"{100 * a['coverage_1sigma']['mean']:.0f}% / {100 * a['coverage_2sigma']['mean']:.0f}%")
+    lines.append(f"| {IDENTITY_LABELS.get(name, _label(name))} | {given} | {a['seeds']} | {_fmt(a['average'], 2)} | "
+                 f"{_fmt(a['r2'], 2)} | {cov} |")
+  if const:
+    lines.append(f"| Constant (train mean) | | | {_fmt(const['average'], 2)} | {_fmt(const['r2'], 2)} | |")
+  lines.append("")
+  share, pv = study["identity_share_pct"], study["pose_vs_identity"]
+  if share is not None:
+    lines.append(f"- Node identity alone recovers {share:.0f}% of CondConv's gain over early fusion "
+                 "((early - node identity) / (early - CondConv)).")
+  if pv:
+    if pv["beyond_spread"] is None:
+      told = "one seed: not tested against the seed spread"
+    else:
+      told = (f"{'beyond' if pv['beyond_spread'] else 'inside'} the seed spread "
+              f"({abs(pv['gap_cm']):.2f} cm against {pv['spread_cm']:.2f} cm)")
+    lines.append(f"- The poses against node identity: {pv['gap_cm']:+.2f} cm of error in the poses' favour, {told}.")
+  lines.append("")
+  return lines
+
+
+def _identity_figure(path: str, study: dict) -> None:
+  from matplotlib import pyplot as plt
+  fig, ax = plt.subplots(figsize=(6.4, 4.2))
+  names = [n for n, _ in IDENTITY_ROWS if n in study["models"]]
+  means = [study["models"][n]["average"]["mean"] for n in names]
+  stds = [study["models"][n]["average"]["std"] or 0.0 for n in names]
+  ax.bar(range(len(names)), means, yerr=stds, capsize=4, color="tab:blue", label="unseen test views")
+  const = next((study["models"][n].get("constant") for n in names if study["models"][n].get("constant")), None)
+  if const:
+    ax.axhline(const["average"]["mean"], color="gray", linestyle="--", label="constant (train mean)")
+  ax.set_xticks(range(len(names)), [IDENTITY_LABELS.get(n, _label(n)) for n in names], fontsize=8)
+  ax.set_ylabel("view-average error (cm)")
+  _finish(fig, ax, "The pose as geometry or as node identity", path)
+
+
 def _views_json(config: dict) -> Optional[dict]:
   root = (config.get("data") or {}).get("root")
   if not root:
@@ -519,7 +616,8 @@ def studies(out: str, rows: dict, aggs_of, requested: bool = False) -> tuple[dic
   import matplotlib
   matplotlib.use("Agg")
   doc = {"pose_noise": pose_noise_study(rows), "node_drop": node_drop_study(rows),
-         "placements": placements_study(rows, aggs_of), "interpolation": interpolation_study(rows)}
+         "placements": placements_study(rows, aggs_of), "identity": identity_study(rows, aggs_of),
+         "interpolation": interpolation_study(rows)}
   train_views = _train_view_count(rows)
   lines = []
   if doc["pose_noise"]:
@@ -528,6 +626,9 @@ def studies(out: str, rows: dict, aggs_of, requested: bool = False) -> tuple[dic
   if doc["placements"]:
     _placements_figure(os.path.join(out, FIGURES["placements"]), doc["placements"], train_views)
     lines += _placements_section(doc["placements"], train_views)
+  if doc["identity"]:
+    _identity_figure(os.path.join(out, FIGURES["identity"]), doc["identity"])
+    lines += _identity_section(doc["identity"])
   if doc["node_drop"]:
     _node_drop_figure(os.path.join(out, FIGURES["node_drop"]), doc["node_drop"])
     lines += _node_drop_section(doc["node_drop"])
