@@ -246,6 +246,22 @@ def test_identity_study_compares_node_identity_with_the_pose_over_the_node_id_se
   assert studies.identity_study({"early": rows["early"]}, aggs_of) == {}
 
 
+def test_the_report_keeps_a_copy_of_views_json_for_a_checkout_without_the_dataset(tmp_path):
+  from flexloc_jax.lab.reproduce import studies
+  data, out = tmp_path / "data", tmp_path / "out"
+  data.mkdir(), out.mkdir()
+  doc = {"views": [{"name": "train00", "split": "train"}, {"name": "test00", "split": "test"}]}
+  (data / "views.json").write_text(json.dumps(doc))
+  config = {"data": {"root": str(data)}}
+  rows = {"early": {"runs": [{"config": config}]}}
+  studies.keep_views(str(out), rows)
+  assert json.loads((out / "views.json").read_text()) == doc
+  os.remove(data / "views.json")                     # a clean checkout: the dataset is not there
+  studies.keep_views(str(out), rows)                 # nothing to copy: the copy stays
+  assert studies._views_json(config, str(out)) == doc and studies._views_json(config) is None
+  assert studies._train_view_count(rows, str(out)) == 1
+
+
 # ------------------------------------------------------------------------------------------ end to end
 
 

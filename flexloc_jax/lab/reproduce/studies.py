@@ -29,6 +29,7 @@ from flexloc_jax.eval import metrics
 from flexloc_jax.lab.reproduce.plan import (LABELS, NODE_DROP_MODELS, PLACEMENT_VIEWS, PLAN, POSE_NOISE_MODELS, ROOT,
                                             STUDY_ROWS)
 from flexloc_jax.lab.reproduce.runner import _read_json
+from flexloc_jax.runtime.fileio import write_text_atomic
 from flexloc_jax.runtime.figures import save_figure
 
 FIGURES = {"pose_noise": "study_pose_noise.png", "node_drop": "study_node_drop.png",
@@ -462,12 +463,40 @@ def _identity_figure(path: str, study: dict) -> None:
   _finish(fig, ax, "The pose as geometry or as node identity", path)
 
 
-def _views_json(config: dict) -> Optional[dict]:
+VIEWS_COPY = "views.json"  # OUT's copy of the runs' dataset views.json (keep_views)
+
+
+def _dataset_views_path(config: dict) -> Optional[str]:
   root = (config.get("data") or {}).get("root")
   if not root:
     return None
   root = root if os.path.isabs(root) else os.path.join(ROOT, root)
-  return _read_json(os.path.join(root, "views.json"))
+  return os.path.join(root, "views.json")
+
+
+def _views_json(config: dict, out: Optional[str] = None) -> Optional[dict]:
+  """The views.json of a run's dataset (its data.root), else OUT's copy of it (`keep_views`)."""
+  path = _dataset_views_path(config)
+  doc = _read_json(path) if path else None
+  if doc is None and out:
+    doc = _read_json(os.path.join(out, VIEWS_COPY))
+  return doc
+
+
+def keep_views(out: str, rows: dict) -> None:
+  """Copies the runs' dataset views.json (the views' poses and splits) into OUT, so that a report rewritten
+  where the dataset is absent (a clean checkout of committed results) still has them; nothing when the
+  dataset is not here."""
+  for e in rows.values():
+    for r in e["runs"]:
+      path = _dataset_views_path(r["config"])
+      if path and os.path.isfile(path):
+        with open(path) as fh:
+          text = fh.read()
+        target = os.path.join(out, VIEWS_COPY)
+        if _read_json(target) != json.loads(text):
+          write_text_atomic(target, text)
+        return
 
 
 def view_distances(views_doc: dict, train_views: Sequence = ()) -> dict:
@@ -509,7 +538,7 @@ def _per_view_errors(path: str, estimator: str) -> dict:
   return out
 
 
-def interpolation_study(rows: dict) -> dict:
+def interpolation_study(rows: dict, out: Optional[str] = None) -> dict:
   """Interpolation against extrapolation: per test view its distance to the nearest train view and each main
   row's per-view error (seeds averaged), the constant's, and per model the Pearson correlation and the
   least-squares slope of error on distance. {} without views.json or test predictions."""
@@ -517,7 +546,7 @@ def interpolation_study(rows: dict) -> dict:
   if not main:
     return {}
   first = rows[main[0]]["runs"][0]
-  views_doc = _views_json(first["config"])
+  views_doc = _views_json(first["config"], out)
   if not views_doc:
     return {}
   dist = view_distances(views_doc, tuple((first["config"].get("data") or {}).get("train_views") or ()))
@@ -599,10 +628,10 @@ def _interpolation_figure(path: str, study: dict) -> None:
 # ------------------------------------------------------------------------------------------ all of them
 
 
-def _train_view_count(rows: dict) -> Optional[int]:
+def _train_view_count(rows: dict, out: Optional[str] = None) -> Optional[int]:
   for e in rows.values():
     for r in e["runs"]:
-      doc = _views_json(r["config"])
+      doc = _views_json(r["config"], out)
       if doc:
         return sum(v.get("split") == "train" for v in doc["views"])
   return None
@@ -615,10 +644,11 @@ def studies(out: str, rows: dict, aggs_of, requested: bool = False) -> tuple[dic
   another study's outputs."""
   import matplotlib
   matplotlib.use("Agg")
+  keep_views(out, rows)
   doc = {"pose_noise": pose_noise_study(rows), "node_drop": node_drop_study(rows),
          "placements": placements_study(rows, aggs_of), "identity": identity_study(rows, aggs_of),
-         "interpolation": interpolation_study(rows)}
-  train_views = _train_view_count(rows)
+         "interpolation": interpolation_study(rows, out)}
+  train_views = _train_view_count(rows, out)
   lines = []
   if doc["pose_noise"]:
     _pose_noise_figure(os.path.join(out, FIGURES["pose_noise"]), doc["pose_noise"])
