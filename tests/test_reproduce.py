@@ -241,9 +241,14 @@ def test_identity_study_compares_node_identity_with_the_pose_over_the_node_id_se
   assert "| CondConv, node identity | the node's one-hot index | 2 | 32.00 ± 1.41 |" in text
   assert "| Constant (train mean) | | | 120.00 ± 0.00 | 0.00 ± 0.00 | |" in text and "recovers 95% of CondConv's gain" in text
   assert "+2.00 cm of error in the poses' favour, inside the seed spread" in text
+  assert "seed(s) that every row finished" in text
   studies._identity_figure(str(tmp_path / "id.png"), st)
   assert os.path.getsize(tmp_path / "id.png") > 1000
   assert studies.identity_study({"early": rows["early"]}, aggs_of) == {}
+  rows["condconv"]["runs"] = rows["condconv"]["runs"][1:]  # condconv lacks seed 0: seed 1 is the only pair
+  assert studies.identity_study(rows, aggs_of)["seeds"] == [1]
+  rows["condconv"]["runs"] = [run(1, 80.0)]                 # no gain over early fusion: no share
+  assert studies.identity_study(rows, aggs_of)["identity_share_pct"] is None
 
 
 def test_the_report_keeps_a_copy_of_views_json_for_a_checkout_without_the_dataset(tmp_path):
@@ -254,12 +259,23 @@ def test_the_report_keeps_a_copy_of_views_json_for_a_checkout_without_the_datase
   (data / "views.json").write_text(json.dumps(doc))
   config = {"data": {"root": str(data)}}
   rows = {"early": {"runs": [{"config": config}]}}
+  other = tmp_path / "other"                         # a second dataset's runs in the same OUT
+  other.mkdir()
+  doc2 = {"views": [{"name": "train00", "split": "train"}, {"name": "train01", "split": "train"}]}
+  (other / "views.json").write_text(json.dumps(doc2))
+  config2 = {"data": {"root": str(other)}}
+  rows["cln"] = {"runs": [{"config": config2}]}
   studies.keep_views(str(out), rows)
-  assert json.loads((out / "views.json").read_text()) == doc
-  os.remove(data / "views.json")                     # a clean checkout: the dataset is not there
-  studies.keep_views(str(out), rows)                 # nothing to copy: the copy stays
+  os.remove(data / "views.json")                     # a clean checkout: the datasets are not there
+  os.remove(other / "views.json")
+  studies.keep_views(str(out), rows)                 # nothing to copy: the copies stay
   assert studies._views_json(config, str(out)) == doc and studies._views_json(config) is None
-  assert studies._train_view_count(rows, str(out)) == 1
+  assert studies._views_json(config2, str(out)) == doc2  # each run gets its own dataset's copy
+  assert studies._views_json({"data": {"root": str(tmp_path / "third")}}, str(out)) is None
+  assert studies._train_view_count({"early": rows["early"]}, str(out)) == 1
+  (data / "views.json").write_text("{truncated")     # a corrupt dataset file: the copy stays, no crash
+  studies.keep_views(str(out), rows)
+  assert studies._views_json(config2, str(out)) == doc2 and studies._views_json(config, str(out)) == doc
 
 
 # ------------------------------------------------------------------------------------------ end to end

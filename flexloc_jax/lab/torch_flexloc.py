@@ -79,6 +79,9 @@ class TorchSpec:
     if m.conditioning != "condconv" or m.image_backbone != "resnet18":
       raise ValueError(f"torch_flexloc ports the reference's CondConv model with ResNet-18 image backbones, "
                        f"not conditioning={m.conditioning!r} with image_backbone={m.image_backbone!r}")
+    if m.get("pose_input", "pose") != "pose":
+      raise ValueError(f"torch_flexloc conditions on the pose, as the reference does, not on "
+                       f"model.pose_input={m.pose_input!r}")
     head_hidden = m.head_hidden or m.token_dim
     if head_hidden != m.token_dim:
       raise ValueError(f"the reference's head is token_dim wide ({m.token_dim}), not {head_hidden}")

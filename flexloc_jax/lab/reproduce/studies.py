@@ -388,17 +388,22 @@ def identity_study(rows: dict, aggs_of) -> dict:
   if not entry or not entry["runs"]:
     return {}
   seeds = {r["seed"] for r in entry["runs"]}
+  for name, _ in IDENTITY_ROWS:  # the seeds every row finished, so that the rows are paired
+    finished = {r["seed"] for r in (rows.get(name) or {}).get("runs", [])}
+    seeds = seeds & finished if finished else seeds
+  placement = ((entry["runs"][0].get("config") or {}).get("data") or {}).get("sim_placement")
   models = {}
   for name, _ in IDENTITY_ROWS:
     e = rows.get(name)
     a = aggs_of(e, seeds) if e and e["runs"] else None
     if a:
       models[name] = a
-  out = {"seeds": sorted(seeds), "models": models, "identity_share_pct": None, "pose_vs_identity": None}
+  out = {"seeds": sorted(seeds), "placement": placement, "models": models, "identity_share_pct": None,
+         "pose_vs_identity": None}
   avg = {k: m["average"] for k, m in models.items()}
   if all(k in avg for k in ("early", "condconv", "condconv-nodeid")):
     e, c, i = (avg[k]["mean"] for k in ("early", "condconv", "condconv-nodeid"))
-    out["identity_share_pct"] = 100.0 * (e - i) / (e - c) if e != c else None
+    out["identity_share_pct"] = 100.0 * (e - i) / (e - c) if e > c else None  # only of a gain
   if "condconv" in avg and "condconv-nodeid" in avg:
     c, i = avg["condconv"], avg["condconv-nodeid"]
     spread = None if c["std"] is None or i["std"] is None else c["std"] + i["std"]
@@ -411,12 +416,17 @@ def _identity_section(study: dict) -> list:
   if not study:
     return []
   n = len(study["seeds"])
+  placement = study.get("placement")
   lines = ["## Beyond the paper: the pose as geometry or as node identity", "",
            "CondConv given, in place of each node's pose, the node's one-hot index (model.pose_input='node_id': "
-           "the same network, whose conditioning then knows which node a sensor belongs to and nothing of where "
-           "that node stands), against CondConv given the poses and early fusion, which pools the tokens of all "
-           f"nodes alike. View-average error (cm) on the unseen test views, mean ± std over the {n} seed(s) the "
-           "node-identity row finished (R² over all test frames).", "",
+           "the same network, whose conditioning then knows which node a sensor belongs to and not its pose), "
+           "against CondConv given the poses and early fusion, which pools the tokens of all nodes alike. "
+           + (f"The node placement is `{placement}`"
+              + (": each node keeps a home sector of the room, so its index also tells roughly where it stands "
+                 "(its sector), and the poses add where in the sector and how it looks. " if placement == "sectors"
+                 else ". ") if placement else "")
+           + f"View-average error (cm) on the unseen test views, mean ± std over the {n} seed(s) that every row "
+           "finished (R² over all test frames).", "",
            f"![node identity]({FIGURES['identity']})", "",
            "| model | its conditioning is given | seeds | view average (cm) | R² | 1σ / 2σ coverage |",
            "|---|---|---|---|---|---|"]
@@ -475,28 +485,32 @@ def _dataset_views_path(config: dict) -> Optional[str]:
 
 
 def _views_json(config: dict, out: Optional[str] = None) -> Optional[dict]:
-  """The views.json of a run's dataset (its data.root), else OUT's copy of it (`keep_views`)."""
+  """The views.json of a run's dataset (its data.root), else OUT's copy of that dataset's (`keep_views`)."""
   path = _dataset_views_path(config)
   doc = _read_json(path) if path else None
-  if doc is None and out:
-    doc = _read_json(os.path.join(out, VIEWS_COPY))
+  if doc is None and out and path:
+    kept = _read_json(os.path.join(out, VIEWS_COPY)) or {}
+    doc = (kept.get("datasets") or {}).get((config.get("data") or {}).get("root"))
   return doc
 
 
 def keep_views(out: str, rows: dict) -> None:
-  """Copies the runs' dataset views.json (the views' poses and splits) into OUT, so that a report rewritten
-  where the dataset is absent (a clean checkout of committed results) still has them; nothing when the
-  dataset is not here."""
+  """Keeps in OUT/views.json a copy of each of the runs' datasets' views.json (the views' poses and splits),
+  keyed by the runs' data.root, so that a report rewritten where the datasets are absent (a clean checkout of
+  committed results) still has them. A dataset not here, or whose views.json does not parse, keeps its copy."""
+  target = os.path.join(out, VIEWS_COPY)
+  kept = _read_json(target) or {}
+  datasets = dict(kept.get("datasets") or {})
   for e in rows.values():
     for r in e["runs"]:
+      root = (r["config"].get("data") or {}).get("root")
       path = _dataset_views_path(r["config"])
-      if path and os.path.isfile(path):
-        with open(path) as fh:
-          text = fh.read()
-        target = os.path.join(out, VIEWS_COPY)
-        if _read_json(target) != json.loads(text):
-          write_text_atomic(target, text)
-        return
+      doc = _read_json(path) if path and root not in (None, "") else None
+      if doc is not None:
+        datasets[root] = doc
+  if datasets != (kept.get("datasets") or {}):
+    write_text_atomic(target, json.dumps({"format": "flexloc-jax reproduce views 1", "datasets": datasets},
+                                         indent=1, sort_keys=True))
 
 
 def view_distances(views_doc: dict, train_views: Sequence = ()) -> dict:
