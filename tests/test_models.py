@@ -173,6 +173,19 @@ def test_pose_input_is_checked(variant, value, match):
     models.ModelSpec.from_config(cfg)
 
 
+def test_pretraining_a_node_id_model_pretrains_the_backbone_alone():
+  """The backbones of a node_id run are pretrained as every run's are (no conditioning, pose_input 'pose'), so
+  they share its pretraining cache entries; the stage's model must build."""
+  from flexloc_jax.train import pretrain
+  cfg = config_lib.get_config("condconv", "tiny")
+  cfg.model.pose_input = "node_id"
+  ref = pretrain.backbone_config(config_lib.get_config("condconv", "tiny"), "audio")
+  got = pretrain.backbone_config(cfg, "audio")
+  models.ModelSpec.from_config(got)  # what the stage builds: refused before, with pose_input left at node_id
+  assert got.model.conditioning == "none" and got.model.pose_input == "pose" and got.data.modalities == ("audio",)
+  assert pretrain._pretrain_key(got, 1000, [0, 1]) == pretrain._pretrain_key(ref, 1000, [0, 1])
+
+
 def test_forward_compiles_once(tiny):
   cfg, model, variables = tiny["condconv"]
 

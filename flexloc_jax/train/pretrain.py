@@ -66,12 +66,7 @@ def pretrain_backbones(config, workdir: str, train_split, mesh) -> dict:
   while todo or deferred:
     waiting = not todo  # only deferred ones left: wait for their holders now
     modality = todo.pop(0) if todo else deferred.pop(0)
-    cfg = ml_collections.ConfigDict(config.to_dict())
-    cfg.model.name, cfg.model.conditioning = "flexloc", "none"  # the backbone alone, as every model has it
-    cfg.data.modalities = (modality,)
-    cfg.train.learning_rate = p.learning_rate
-    cfg.train.lr_schedule = "constant"  # the stage's own rate, not the main run's schedule
-    cfg.train.modality_keep_prob = 1.0
+    cfg = backbone_config(config, modality)
     m_index = list(config.data.modalities).index(modality)
     key = _pretrain_key(cfg, config.seed + 1000 + m_index, idx)
     path = os.path.join(cache, f"{modality}-{key}.msgpack")
@@ -153,6 +148,19 @@ def _claim_pretraining(path: str, poll_s: float = 2.0, wait: bool = True) -> Opt
         pass
     return release
   return lambda: None
+
+
+def backbone_config(config, modality: str):
+  """The config of one backbone's pretraining: the early-fusion model of `modality` alone, with no conditioning
+  (as every model has the backbone), at the pretraining's own constant learning rate, nothing dropped."""
+  cfg = ml_collections.ConfigDict(config.to_dict())
+  cfg.model.name, cfg.model.conditioning = "flexloc", "none"
+  cfg.model.pose_input = "pose"  # no network is given the pose (or a node index) here
+  cfg.data.modalities = (modality,)
+  cfg.train.learning_rate = config.pretrain.learning_rate
+  cfg.train.lr_schedule = "constant"  # the stage's own rate, not the main run's schedule
+  cfg.train.modality_keep_prob = 1.0
+  return cfg
 
 
 def _pretrain_key(cfg, seed: int, idx) -> str:
