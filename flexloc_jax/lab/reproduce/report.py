@@ -14,6 +14,7 @@ from flexloc_jax import data as data_lib
 from flexloc_jax.lab.reproduce.studies import studies as study_report
 from flexloc_jax.lab.reproduce.plan import DEFAULT_PLACEMENT, LABELS, PLAN, ROOT, Run
 from flexloc_jax.lab.reproduce.runner import LOG_NAME, _fmt_s, _read_json, _write_json, git_commit
+from flexloc_jax.lab.reproduce.spread import compare
 from flexloc_jax.runtime.figures import save_figure
 
 # ------------------------------------------------------------------------------------------ paper numbers
@@ -215,21 +216,8 @@ def _training_length(rows: dict, aggs: dict) -> dict:
     e, c = out["early"]["long_cm"]["mean"], out["cln"]["long_cm"]["mean"]
     doc["cln_vs_early_pct"] = 100.0 * (e - c) / e
   if "condconv" in out and aggs.get("late"):
-    doc["condconv_long_vs_late"] = compare(_agg(rows["condconv-1.5x"]), aggs["late"])
+    doc["condconv_long_vs_late"] = compare(aggs.get("condconv-1.5x"), aggs["late"])
   return doc
-
-
-def compare(a: dict, b: dict) -> dict:
-  """A against B (view averages, mean +- std over seeds): improvement in % of B; is the gap, better or worse,
-  beyond the seed spread?"""
-  if not a or not b or a["average"]["mean"] is None or b["average"]["mean"] is None:
-    return {"available": False}
-  ma, mb = a["average"]["mean"], b["average"]["mean"]
-  sa, sb = a["average"]["std"], b["average"]["std"]
-  spread = None if sa is None or sb is None else sa + sb
-  return {"available": True, "a_cm": ma, "b_cm": mb, "improvement_pct": 100.0 * (mb - ma) / mb,
-          "gap_cm": mb - ma, "spread_cm": spread,
-          "beyond_spread": None if spread is None else bool(abs(mb - ma) > spread)}  # either direction
 
 
 def _paper_pct(a: str, b: str) -> Optional[float]:

@@ -29,6 +29,7 @@ from flexloc_jax.eval import metrics
 from flexloc_jax.lab.reproduce.plan import (LABELS, NODE_DROP_MODELS, PLACEMENT_VIEWS, PLAN, POSE_NOISE_MODELS, ROOT,
                                             STUDY_ROWS)
 from flexloc_jax.lab.reproduce.runner import _read_json
+from flexloc_jax.lab.reproduce.spread import compare
 from flexloc_jax.runtime.fileio import write_text_atomic
 from flexloc_jax.runtime.figures import save_figure
 
@@ -378,12 +379,11 @@ IDENTITY_LABELS = {"condconv-nodeid": "CondConv, node identity"}
 
 
 def identity_study(rows: dict, aggs_of) -> dict:
-  """Pose as geometry or as node identity: {seeds, models: {row: aggregate over those seeds},
-  identity_share_pct, pose_vs_identity} from the condconv-nodeid row and the condconv and early rows, over the
-  seeds the node-id row finished. `identity_share_pct`: the share of CondConv's gain over early fusion that
-  node identity alone recovers, (early - node id) / (early - condconv); `pose_vs_identity`: the pose's gain
-  over node identity (cm) against the seed spread (the sum of the two standard deviations). {} without
-  condconv-nodeid runs."""
+  """Pose as geometry or as node identity: {seeds, placement, models: {row: aggregate over those seeds},
+  constant, identity_share_pct, pose_vs_identity} from the condconv-nodeid row and the condconv and early rows,
+  over the seeds that every row finished. `identity_share_pct`: the share of CondConv's gain over early fusion
+  that node identity alone recovers, (early - node id) / (early - condconv); `pose_vs_identity`: CondConv
+  against the node-id row (spread.compare: its `gap_cm` is the poses' gain). {} without condconv-nodeid runs."""
   entry = rows.get("condconv-nodeid")
   if not entry or not entry["runs"]:
     return {}
@@ -398,48 +398,44 @@ def identity_study(rows: dict, aggs_of) -> dict:
     a = aggs_of(e, seeds) if e and e["runs"] else None
     if a:
       models[name] = a
-  out = {"seeds": sorted(seeds), "placement": placement, "models": models, "identity_share_pct": None,
-         "pose_vs_identity": None}
-  avg = {k: m["average"] for k, m in models.items()}
-  if all(k in avg for k in ("early", "condconv", "condconv-nodeid")):
-    e, c, i = (avg[k]["mean"] for k in ("early", "condconv", "condconv-nodeid"))
+  pose_vs_identity = compare(models.get("condconv"), models.get("condconv-nodeid"))
+  out = {"seeds": sorted(seeds), "placement": placement, "models": models,
+         "constant": next((m["constant"] for m in models.values() if m.get("constant")), None),
+         "identity_share_pct": None, "pose_vs_identity": pose_vs_identity if pose_vs_identity["available"] else None}
+  if all(k in models for k in ("early", "condconv", "condconv-nodeid")):
+    e, c, i = (models[k]["average"]["mean"] for k in ("early", "condconv", "condconv-nodeid"))
     out["identity_share_pct"] = 100.0 * (e - i) / (e - c) if e > c else None  # only of a gain
-  if "condconv" in avg and "condconv-nodeid" in avg:
-    c, i = avg["condconv"], avg["condconv-nodeid"]
-    spread = None if c["std"] is None or i["std"] is None else c["std"] + i["std"]
-    out["pose_vs_identity"] = {"gap_cm": i["mean"] - c["mean"], "spread_cm": spread,
-                               "beyond_spread": None if spread is None else bool(abs(i["mean"] - c["mean"]) > spread)}
   return out
 
 
 def _identity_section(study: dict) -> list:
   if not study:
     return []
-  n = len(study["seeds"])
   placement = study.get("placement")
+  if placement == "sectors":
+    placement_text = ("The node placement is `sectors`: each node keeps a home sector of the room, so its index "
+                      "also tells roughly where it stands (its sector), and the poses add where in the sector and "
+                      "how it looks. ")
+  else:
+    placement_text = f"The node placement is `{placement}`. " if placement else ""
   lines = ["## Beyond the paper: the pose as geometry or as node identity", "",
            "CondConv given, in place of each node's pose, the node's one-hot index (model.pose_input='node_id': "
            "the same network, whose conditioning then knows which node a sensor belongs to and not its pose), "
            "against CondConv given the poses and early fusion, which pools the tokens of all nodes alike. "
-           + (f"The node placement is `{placement}`"
-              + (": each node keeps a home sector of the room, so its index also tells roughly where it stands "
-                 "(its sector), and the poses add where in the sector and how it looks. " if placement == "sectors"
-                 else ". ") if placement else "")
-           + f"View-average error (cm) on the unseen test views, mean ± std over the {n} seed(s) that every row "
-           "finished (R² over all test frames).", "",
+           + placement_text + "View-average error (cm) on the unseen test views, mean ± std over the "
+           f"{len(study['seeds'])} seed(s) that every row finished (R² over all test frames).", "",
            f"![node identity]({FIGURES['identity']})", "",
            "| model | its conditioning is given | seeds | view average (cm) | R² | 1σ / 2σ coverage |",
            "|---|---|---|---|---|---|"]
-  const = None
   for name, given in IDENTITY_ROWS:
     a = study["models"].get(name)
     if not a:
       continue
-    const = const or a.get("constant")
     cov = "n/a" if a["coverage_1sigma"]["mean"] is None else (
         f"{100 * a['coverage_1sigma']['mean']:.0f}% / {100 * a['coverage_2sigma']['mean']:.0f}%")
     lines.append(f"| {IDENTITY_LABELS.get(name, _label(name))} | {given} | {a['seeds']} | {_fmt(a['average'], 2)} | "
                  f"{_fmt(a['r2'], 2)} | {cov} |")
+  const = study["constant"]
   if const:
     lines.append(f"| Constant (train mean) | | | {_fmt(const['average'], 2)} | {_fmt(const['r2'], 2)} | |")
   lines.append("")
@@ -465,9 +461,8 @@ def _identity_figure(path: str, study: dict) -> None:
   means = [study["models"][n]["average"]["mean"] for n in names]
   stds = [study["models"][n]["average"]["std"] or 0.0 for n in names]
   ax.bar(range(len(names)), means, yerr=stds, capsize=4, color="tab:blue", label="unseen test views")
-  const = next((study["models"][n].get("constant") for n in names if study["models"][n].get("constant")), None)
-  if const:
-    ax.axhline(const["average"]["mean"], color="gray", linestyle="--", label="constant (train mean)")
+  if study["constant"]:
+    ax.axhline(study["constant"]["average"]["mean"], color="gray", linestyle="--", label="constant (train mean)")
   ax.set_xticks(range(len(names)), [IDENTITY_LABELS.get(n, _label(n)) for n in names], fontsize=8)
   ax.set_ylabel("view-average error (cm)")
   _finish(fig, ax, "The pose as geometry or as node identity", path)
@@ -501,13 +496,12 @@ def keep_views(out: str, rows: dict) -> None:
   target = os.path.join(out, VIEWS_COPY)
   kept = _read_json(target) or {}
   datasets = dict(kept.get("datasets") or {})
-  for e in rows.values():
-    for r in e["runs"]:
-      root = (r["config"].get("data") or {}).get("root")
-      path = _dataset_views_path(r["config"])
-      doc = _read_json(path) if path and root not in (None, "") else None
-      if doc is not None:
-        datasets[root] = doc
+  configs = {(r["config"].get("data") or {}).get("root"): r["config"] for e in rows.values() for r in e["runs"]}
+  for root, config in configs.items():  # each dataset read once, however many runs share it
+    path = _dataset_views_path(config)
+    doc = _read_json(path) if path else None
+    if doc is not None:
+      datasets[root] = doc
   if datasets != (kept.get("datasets") or {}):
     write_text_atomic(target, json.dumps({"format": "flexloc-jax reproduce views 1", "datasets": datasets},
                                          indent=1, sort_keys=True))
