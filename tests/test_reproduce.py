@@ -64,17 +64,21 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   assert {"early", "condconv", "cln", "both", "late", "pose_token", "cross_attention", "condconv-nodropout",
           "condconv-nopretrain", "cln-nopretrain", "early-1view", "early-sameview"} == {r.row.name for r in default}
   full = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False, steps_study=True)
-  assert {r.row.name for r in full} - {r.row.name for r in default} == {"early-3x", "cln-3x", "condconv-1.5x"}
+  assert {r.row.name for r in full} - {r.row.name for r in default} == {"early-3x", "cln-3x"}
   named = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=False, variants=["cln-3x"])
   assert [r.name for r in named] == ["cln-3x-seed0"]  # naming an opt-in row runs it
   per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN}  # the opt-in rows included
   assert len(full) == sum(per_row.values()) and per_row["condconv"] == 3 and per_row["early-1view"] == 1
   plan_steps, plan_pre = reproduce.STEPS["cpu"]["full"]
-  slow = {"late", "both"}  # the slow learners: more of the budget
+  slow = {"late", "both", "condconv", "condconv-nodropout", "condconv-nopretrain"}  # more of the budget
   assert all(r.steps == round(plan_steps * r.row.steps_factor *
                               (reproduce.SLOW_STEPS_SCALE if r.row.name in slow else 1)) for r in full)
   assert {r.row.name for r in full if r.row.steps_scale != 1} == slow and reproduce.SLOW_STEPS_SCALE > 1
-  assert [r.steps for r in full if r.name.startswith(("cln-3x", "condconv-1.5x-seed0"))] == [2100, 1050]
+  assert [r.steps for r in full if r.name.startswith(("cln-3x", "condconv-seed0"))] == [2100, 1050]
+  studies = reproduce.make_plan(str(tmp_path), "cpu", 2, quick=False, studies=True)
+  assert {r.name: r.steps for r in studies if r.row.study in ("placements", "identity") and r.seed == 0} == {
+      "early-views1-seed0": 700, "early-views3-seed0": 700, "early-views6-seed0": 700, "condconv-views1-seed0": 1050,
+      "condconv-views3-seed0": 1050, "condconv-views6-seed0": 1050, "condconv-nodeid-seed0": 1050}
   # seed-major, and within a seed the longest runs first
   assert [r.seed for r in full] == sorted(r.seed for r in full)
   assert all(a.steps >= b.steps for a, b in zip(full, full[1:]) if a.seed == b.seed)
@@ -183,7 +187,7 @@ def test_coverage_convergence_claims_and_ablation_verdicts_are_computed():
   assert "it helps" in verdict
 
 
-def test_training_length_pairs_seeds_and_compares_the_longer_condconv_with_late_fusion():
+def test_training_length_pairs_each_main_row_with_its_longer_row_over_the_seeds_both_finished():
   from flexloc_jax.lab.reproduce import report
 
   def run(seed, cm, steps, best, cov1=0.7):
@@ -192,27 +196,25 @@ def test_training_length_pairs_seeds_and_compares_the_longer_condconv_with_late_
     curve = [(steps // 2, cm + 10.0, None), (best, cm - 1.0, None), (steps, cm, None)]  # best val: cm - 1
     return {"seed": seed, "steps": steps, "best_step": best, "splits": {"test": split}, "val_curve": curve}
 
-  rows = {"condconv": {"runs": [run(0, 30.0, 700, 700), run(1, 34.0, 700, 630), run(2, 26.0, 700, 560)]},
-          "condconv-1.5x": {"runs": [run(0, 24.0, 1050, 1050, 0.6), run(1, 26.0, 1050, 945, 0.7)]},  # no seed 2
-          "late": {"runs": [run(0, 27.0, 1050, 1050), run(1, 29.0, 1050, 1050), run(2, 28.0, 1050, 945)]},
+  rows = {"cln": {"runs": [run(0, 30.0, 700, 700), run(1, 34.0, 700, 630), run(2, 26.0, 700, 560)]},
+          "cln-3x": {"runs": [run(0, 24.0, 2100, 2100, 0.6), run(1, 26.0, 2100, 1890, 0.7)]},  # no seed 2
           "early": {"runs": [run(0, 70.0, 700, 420)]}}  # no longer row: left out
-  aggs = {name: report._agg(entry) for name, entry in rows.items()}
-  doc = report._training_length(rows, aggs)
-  assert list(doc["rows"]) == ["condconv"] and "cln_vs_early_pct" not in doc
-  t = doc["rows"]["condconv"]
+  doc = report._training_length(rows)
+  assert list(doc["rows"]) == ["cln"] and "cln_vs_early_pct" not in doc
+  t = doc["rows"]["cln"]
   # only the seeds both rows finished: 0 and 1 (32 +- 2.83 cm, 25 +- 1.41 cm)
-  assert t["seeds"] == [0, 1] and t["best_steps"] == [700, 630] and t["long_best_steps"] == [1050, 945]
+  assert t["seeds"] == [0, 1] and t["best_steps"] == [700, 630] and t["long_best_steps"] == [2100, 1890]
   assert t["cm"]["mean"] == pytest.approx(32.0) and t["long_cm"]["mean"] == pytest.approx(25.0)
   assert t["cm"]["std"] == pytest.approx(np.std([30.0, 34.0], ddof=1))
   assert t["val_best_cm"]["mean"] == pytest.approx(31.0) and t["long_val_best_cm"]["mean"] == pytest.approx(24.0)
   assert t["long_coverage_1sigma"]["mean"] == pytest.approx(0.65) and t["coverage_1sigma"]["mean"] == pytest.approx(0.7)
-  c = doc["condconv_long_vs_late"]  # the longer row's seeds against all of late fusion's: 25 vs 28 cm
-  assert c["improvement_pct"] == pytest.approx(100 * 3 / 28) and c["beyond_spread"] is True
   text = "\n".join(report._training_length_section(doc))
-  assert "| FlexLoc (CondConv) | 2 | 32.00" in text and "of 1050) | +21.9% | 31.00 ± 2.83 / 24.00 ± 1.41 |" in text
+  assert "| FlexLoc-light (CLN) | 2 | 32.00" in text and "of 2100) | +21.9% | 31.00 ± 2.83 / 24.00 ± 1.41 |" in text
   assert "| 70% / 95%; 65% / 95% |" in text
-  assert "At 1050 steps, late fusion's: **FlexLoc (CondConv) vs Late fusion" in text
-  assert report._training_length({"early": rows["early"]}, {}) == {}
+  rows["early-3x"] = {"runs": [run(0, 60.0, 2100, 2100)]}
+  doc = report._training_length(rows)  # both longer rows: CLN's against early fusion's at 3x (25 vs 60 cm)
+  assert list(doc["rows"]) == ["early", "cln"] and doc["cln_vs_early_pct"] == pytest.approx(100 * 35 / 60)
+  assert report._training_length({"early": rows["early"]}) == {}
 
 
 def test_identity_study_compares_node_identity_with_the_pose_over_the_node_id_seeds(tmp_path):

@@ -33,13 +33,15 @@ class PlanRow:
 
 
 # Late fusion and CondConv + CLN were still improving on val over the last 30% of the steps, in every seed,
-# when every row had the plan's steps (docs/FINDINGS.md).
+# when every row had the plan's steps; CondConv's best val error fell further at these steps too
+# (docs/FINDINGS.md). CondConv's ablation, placement and identity rows train as long as its main row, so that
+# each compares with it at equal steps.
 SLOW_STEPS_SCALE = 1.5
 
 PLAN = (
     # Table I, the CDF and the overhead table: every variant with the paper's training recipe.
     PlanRow("early", "early", "main"),
-    PlanRow("condconv", "condconv", "main", subsets=True),
+    PlanRow("condconv", "condconv", "main", subsets=True, steps_scale=SLOW_STEPS_SCALE),
     PlanRow("cln", "cln", "main"),
     PlanRow("late", "late", "main", steps_scale=SLOW_STEPS_SCALE),
     PlanRow("both", "both", "main", steps_scale=SLOW_STEPS_SCALE),
@@ -47,9 +49,10 @@ PLAN = (
     PlanRow("cross_attention", "cross_attention", "main"),
     # Modality dropout: condconv (keep prob 0.5 in "condconv") against keep prob 1.0 (no dropout).
     PlanRow("condconv-nodropout", "condconv", "dropout", (("train.modality_keep_prob", 1.0),), seeds="one",
-            subsets=True),
+            subsets=True, steps_scale=SLOW_STEPS_SCALE),
     # Backbone pretraining: condconv and cln (pretrained in "condconv", "cln") from scratch.
-    PlanRow("condconv-nopretrain", "condconv", "pretrain", (("pretrain.enabled", False),), seeds="one"),
+    PlanRow("condconv-nopretrain", "condconv", "pretrain", (("pretrain.enabled", False),), seeds="one",
+            steps_scale=SLOW_STEPS_SCALE),
     PlanRow("cln-nopretrain", "cln", "pretrain", (("pretrain.enabled", False),), seeds="one"),
     # Motivation: early fusion on the first 80% of train view 0's frames (pretraining too), tested on the held-out
     # 20% of that view and on the unseen test views; no model selection on the (unseen) validation views.
@@ -65,20 +68,19 @@ PLAN = (
     # Opt-in (--steps_study).
     PlanRow("early-3x", "early", "steps", seeds="one", steps_factor=3, opt_in=True),
     PlanRow("cln-3x", "cln", "steps", seeds="one", steps_factor=3, opt_in=True),
-    # CondConv at late fusion's and CondConv + CLN's steps, every seed: does its comparison with them depend on
-    # the steps? Its val curve had flattened at the plan's steps, theirs had not.
-    PlanRow("condconv-1.5x", "condconv", "steps", steps_factor=SLOW_STEPS_SCALE, opt_in=True),
 )
 PLACEMENT_VIEWS = (1, 3, 6)
 # Beyond the paper (--studies), the rows they train: placements needed. Early fusion and CondConv trained on
 # the first k train views (k in PLACEMENT_VIEWS; all of them is the main rows), 2 seeds, model selection on the
 # val views as in the main rows. A size's rows with k >= its train views are left out (tiny has 4).
 STUDY_ROWS = tuple(PlanRow(f"{m}-views{k}", m, "placements", (("data.train_views", tuple(range(k))),), seeds="two",
-                           opt_in=True, quick=k == 1) for m in ("early", "condconv") for k in PLACEMENT_VIEWS) + (
+                           opt_in=True, quick=k == 1, steps_scale=SLOW_STEPS_SCALE if m == "condconv" else 1.0)
+                   for m in ("early", "condconv") for k in PLACEMENT_VIEWS) + (
     # Pose as geometry or as node identity: CondConv given each node's one-hot index in place of its pose
     # (model.pose_input), every seed, against the main condconv and early rows. Early fusion pools the tokens of
     # all nodes alike; a conditioned model also learns which node a sensor belongs to.
-    PlanRow("condconv-nodeid", "condconv", "identity", (("model.pose_input", "node_id"),), opt_in=True),)
+    PlanRow("condconv-nodeid", "condconv", "identity", (("model.pose_input", "node_id"),), opt_in=True,
+            steps_scale=SLOW_STEPS_SCALE),)
 # The --studies: their rows (STUDY_ROWS, studies "placements" and "identity") and the extra bin/evaluate passes
 # of the main rows' runs (`study_evals`); "interpolation" reads the main rows' test predictions and needs neither.
 STUDIES = ("pose_noise", "node_drop", "placements", "identity", "interpolation")

@@ -183,14 +183,13 @@ def _agg(entry: dict, split: str = "test") -> dict:
 
 
 # The training-length rows (study "steps", opt-in): (the main row, its longer row).
-LONG_ROWS = (("early", "early-3x"), ("cln", "cln-3x"), ("condconv", "condconv-1.5x"))
+LONG_ROWS = (("early", "early-3x"), ("cln", "cln-3x"))
 
 
-def _training_length(rows: dict, aggs: dict) -> dict:
+def _training_length(rows: dict) -> dict:
   """Each main row of LONG_ROWS against its longer row, over the seeds both finished: {rows: {name: long row,
   seeds, steps, long steps, and of each the test view average, R^2, 1-/2-sigma coverage and best validation error
-  (mean +- std; keys with a `long_` prefix for the longer row) and the selected steps}}; with CondConv's longer
-  row also its comparison with late fusion at its own steps (`condconv_long_vs_late`). {} when none has both.
+  (mean +- std; keys with a `long_` prefix for the longer row) and the selected steps}}. {} when none has both.
   The best validation error is what a choice between the two lengths may be made on; the test figures are not."""
   def figures(runs: list, prefix: str) -> dict:
     test = lambda key: mean_std([r["splits"]["test"].get(key) for r in runs])
@@ -215,8 +214,6 @@ def _training_length(rows: dict, aggs: dict) -> dict:
   if "early" in out and "cln" in out:
     e, c = out["early"]["long_cm"]["mean"], out["cln"]["long_cm"]["mean"]
     doc["cln_vs_early_pct"] = 100.0 * (e - c) / e
-  if "condconv" in out and aggs.get("late"):
-    doc["condconv_long_vs_late"] = compare(aggs.get("condconv-1.5x"), aggs["late"])
   return doc
 
 
@@ -336,7 +333,7 @@ def write_report(out: str, runs: Sequence[Run], size: str, outcomes: Optional[di
   claim_rows = claims(rows, aggs, comparisons, motivation)
   overhead = _overhead(rows, main)
   pretraining = _pretraining(aggs)
-  training_length = _training_length(rows, aggs)
+  training_length = _training_length(rows)
   study_doc, study_lines = study_report(
       out, rows, lambda entry, seeds: _agg({"runs": [r for r in entry["runs"] if seeds is None or r["seed"] in seeds]}),
       studies)
@@ -721,11 +718,6 @@ def _training_length_section(training_length: dict) -> list:
     add("")
     add(f"At 3x the steps CLN is {_pct(training_length['cln_vs_early_pct'])} better than early fusion "
         f"(paper {_pct(_paper_pct('cln', 'early'))}).")
-  c = training_length.get("condconv_long_vs_late")
-  if c and c.get("available"):
-    add("")
-    add(f"At {training_length['rows']['condconv']['long_steps']} steps, late fusion's: "
-        + _verdict(c, "condconv", "late"))
   add("")
   return lines
 
