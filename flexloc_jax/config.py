@@ -154,6 +154,9 @@ def _data(size: str) -> ml_collections.ConfigDict:
                                      # or view names, e.g. (0,) or ("train00",).
   d.train_fraction = 1.0             # Per trained view, the first fraction of its frames (time order) trained
                                      # on; the rest is held out: bin/evaluate --split=heldout evaluates it.
+  d.select_fraction = 0.0            # > 0: per trained view, the next fraction of its frames after the trained
+                                     # ones is the validation split (model selection on the trained views, for
+                                     # a run that must not select on unseen views); held out: the rest.
   return d
 
 

@@ -59,6 +59,29 @@ def test_train_view_frames_selects_views_and_holds_out_the_last_frames():
     subsets.train_view_frames(cfg, split)
 
 
+def test_select_fraction_takes_the_frames_after_the_trained_ones_for_model_selection():
+  cfg = config_lib.get_config("none", "tiny")
+  split = _FakeSplit()
+  assert subsets.selection_split(cfg, split) is None  # default: select on the val views
+  cfg.data.train_views = ("train00",)
+  cfg.data.train_fraction = 0.5
+  cfg.data.select_fraction = 1 / 3
+  # View 0 in time order 9 7 6 | 4 2 | 0: trained on the first half, the next third selects, the rest held out.
+  trained, selected, held = subsets.train_view_parts(cfg, split)
+  np.testing.assert_array_equal(trained, [6, 7, 9])
+  np.testing.assert_array_equal(selected, [2, 4])
+  np.testing.assert_array_equal(held, [0])
+  np.testing.assert_array_equal(subsets.train_view_frames(cfg, split)[1], [0])  # --split=heldout: the rest only
+  sel = subsets.selection_split(cfg, split)
+  assert isinstance(sel, subsets.SubsetSplit) and list(sel.indices) == [2, 4]
+  cfg.data.select_fraction = 0.6
+  with pytest.raises(ValueError, match=r"select_fraction: expected in \[0, 1 - data.train_fraction = 0.5\)"):
+    subsets.train_view_parts(cfg, split)
+  cfg.data.select_fraction = 0.01  # rounds to no frame of a 6-frame view
+  with pytest.raises(ValueError, match="selects no frame"):
+    subsets.train_view_parts(cfg, split)
+
+
 def test_plan_quick_full_overrides_and_commands(tmp_path):
   default = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False)
   assert {"early", "condconv", "cln", "both", "late", "pose_token", "cross_attention", "condconv-nodropout",
@@ -92,7 +115,8 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   cmd = one_view.train_command()
   assert cmd[0] == sys.executable and cmd[1].endswith("bin/train")
   assert "--config.data.train_views=(0,)" in cmd and "--config.train.num_steps=7" in cmd
-  assert "--config.train.eval_every=7" in cmd  # the one-view model: no model selection on unseen views
+  # the one-view model: 10 validations (7 steps: each), selected on its own view's next frames, not the val views
+  assert "--config.train.eval_every=1" in cmd and "--config.data.select_fraction=0.1" in cmd
   assert "--config.train.eval_every=1" in nodrop.train_command()  # the others: 10 validations (7 steps: each)
   assert one_view.row.splits == ("test", "heldout")
   # Params / MACs (summary.json) once per main row: its first seed's test evaluation; the others skip it.
@@ -169,18 +193,18 @@ def test_coverage_convergence_claims_and_ablation_verdicts_are_computed():
           "condconv": {"coverage_1sigma": ms(0.40), "coverage_2sigma": ms(0.90),
                        "subsets": {"depth": ms(50.0), "radar": ms(80.0), "camera": ms(30.0)}},
           "condconv-nodropout": {"subsets": {"depth": ms(150.0), "radar": ms(60.0), "camera": ms(20.0)}}}
-  row = lambda last: type("Row", (), {"select_last": last})()
-  rows = {"early": {"row": row(False), "runs": [{"name": "early-seed0", "val_curve": [(10, 100.0, None),
+  row = lambda: type("Row", (), {})()
+  rows = {"early": {"row": row(), "runs": [{"name": "early-seed0", "val_curve": [(10, 100.0, None),
                                                   (70, 50.0, None), (100, 49.0, None)]}]},
-          "condconv": {"row": row(False), "runs": [{"name": "condconv-seed0", "val_curve": [(10, 100.0, None),
+          "condconv": {"row": row(), "runs": [{"name": "condconv-seed0", "val_curve": [(10, 100.0, None),
                                                      (70, 50.0, None), (100, 40.0, None)]}]},
-          "early-1view": {"row": row(True), "runs": [{"name": "early-1view-seed0", "val_curve": [(100, 9.0, None)]}]}}
+          "early-1view": {"row": row(), "runs": [{"name": "early-1view-seed0", "val_curve": [(100, 9.0, None)]}]}}
   got = {c["claim"].split(":")[0]: c for c in report.claims(rows, aggs, {}, None)}
   assert got["early"]["holds"] is True and got["early"]["value"] == "62% / 90%"
   assert got["condconv"]["holds"] is False  # 40% 1-sigma: over-confident
   assert got["cln"]["holds"] is None        # no run: missing, not guessed
   flat = next(c for c in got.values() if c["claim"].startswith("every run converged"))
-  # early: 50 -> 49 over the last 30% (2%), condconv: 50 -> 40 (20%); the select-last row is not counted.
+  # early: 50 -> 49 over the last 30% (2%), condconv: 50 -> 40 (20%); a one-point curve is not counted.
   assert flat["holds"] is False and flat["value"] == "worst condconv-seed0: 20.0% (1/2 runs flat)"
   verdict = report._dropout_verdict(aggs)
   assert "better on 1 of 2 subsets" in verdict and "mean 65.0 cm with it, 105.0 cm without" in verdict

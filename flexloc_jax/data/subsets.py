@@ -1,5 +1,6 @@
-"""Parts of a split: the frames a run trains on (`data.train_views`, `data.train_fraction`), the frames it holds
-out, and `SubsetSplit`, a view of a cached split restricted to some frames (also the pretraining stage's)."""
+"""Parts of a split: the frames a run trains on (`data.train_views`, `data.train_fraction`), the frames it selects
+its checkpoint on (`data.select_fraction`), the frames it holds out, and `SubsetSplit`, a view of a cached split
+restricted to some frames (also the pretraining stage's)."""
 from __future__ import annotations
 
 import collections.abc
@@ -61,18 +62,24 @@ class _SubsetArrays(collections.abc.Mapping):
     return len(self._arrays)
 
 
-def train_view_frames(config, train_split) -> tuple[np.ndarray, np.ndarray]:
-  """(trained rows, held-out rows) of the train split under `data.train_views` and `data.train_fraction`.
+def train_view_parts(config, train_split) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(trained rows, selection rows, held-out rows) of the train split under `data.train_views`,
+  `data.train_fraction` and `data.select_fraction`.
 
-  The trained views are `data.train_views` (indices within the split or view names; () = all). Of each,
-  its frames in time order are split at `train_fraction`: the first part is trained on, the rest held out
-  (bin/evaluate --split=heldout). The defaults train on every row and hold out none.
+  The trained views are `data.train_views` (indices within the split or view names; () = all). Of each, its
+  frames in time order are cut at `train_fraction`: the first part is trained on. The next `select_fraction` of
+  its frames form the selection rows (model selection on the trained views, in place of the val views); the
+  rest is held out (bin/evaluate --split=heldout). The defaults train on every row and hold out none.
   """
   d = config.data
   names = list(train_split.view_names)
   view = np.asarray(train_split.arrays["view"][:])
   if not 0 < d.train_fraction <= 1:
     raise ValueError(f"config.data.train_fraction: expected in (0, 1], got {d.train_fraction}")
+  select = float(d.get("select_fraction", 0.0))
+  if not 0 <= select < 1 - d.train_fraction + 1e-9:
+    raise ValueError(f"config.data.select_fraction: expected in [0, 1 - data.train_fraction = "
+                     f"{1 - d.train_fraction:g}), got {select}")
   chosen = []
   for v in (d.train_views or range(len(names))):
     if isinstance(v, str) and v in names:
@@ -86,15 +93,33 @@ def train_view_frames(config, train_split) -> tuple[np.ndarray, np.ndarray]:
     raise ValueError(f"config.pretrain.view {config.pretrain.view} is not among config.data.train_views "
                      f"{tuple(d.train_views)}: pretraining would see untrained views")
   timestamp = np.asarray(train_split.arrays["timestamp"][:])
-  trained, held_out = [], []
+  trained, selected, held_out = [], [], []
   for v in sorted(set(chosen)):
     rows = np.nonzero(view == v)[0]
     rows = rows[np.argsort(timestamp[rows], kind="stable")]
     cut = len(rows) if d.train_fraction >= 1 else int(round(d.train_fraction * len(rows)))
+    end = min(len(rows), cut + int(round(select * len(rows))))
     trained.append(rows[:cut])
-    held_out.append(rows[cut:])
+    selected.append(rows[cut:end])
+    held_out.append(rows[end:])
   cat = lambda parts: np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
-  return cat(trained), cat(held_out)
+  if select and not sum(len(p) for p in selected):
+    raise ValueError(f"config.data.select_fraction={select}: selects no frame of the trained views")
+  return cat(trained), cat(selected), cat(held_out)
+
+
+def train_view_frames(config, train_split) -> tuple[np.ndarray, np.ndarray]:
+  """(trained rows, held-out rows) of `train_view_parts`."""
+  trained, _, held_out = train_view_parts(config, train_split)
+  return trained, held_out
+
+
+def selection_split(config, train_split):
+  """The SubsetSplit of the selection rows (`data.select_fraction` > 0), which validation then uses in place of
+  the val views; None when model selection is on the val views (the default)."""
+  if not config.data.get("select_fraction", 0.0):
+    return None
+  return SubsetSplit(train_split, train_view_parts(config, train_split)[1])
 
 
 def restrict_train_split(config, train_split):

@@ -38,7 +38,7 @@ from flexloc_jax import config as config_lib
 from flexloc_jax import models
 from flexloc_jax.data import SPLITS, pipeline
 from flexloc_jax.data.batch import host_inputs
-from flexloc_jax.data.subsets import restrict_train_split
+from flexloc_jax.data.subsets import restrict_train_split, selection_split
 from flexloc_jax.eval import evaluate, metrics
 from flexloc_jax.eval.predict import jit_eval_step, predict
 from flexloc_jax.models import weights
@@ -139,6 +139,11 @@ def _open_data(config) -> dict:
     splits = open_splits(config, resolve_data_root(config))
   full = splits["train"]
   splits["train"] = restrict_train_split(config, full)  # data.train_views / data.train_fraction
+  selection = selection_split(config, full)  # data.select_fraction: select on the trained views' next frames
+  if selection is not None:
+    splits["val"] = selection
+    log(f"validation: {len(selection)} frames of the trained views (data.select_fraction="
+        f"{config.data.select_fraction:g}), in place of the val views")
   if len(splits["train"]) < config.train.batch_size:
     raise ValueError(f"train split {full.meta['split_dir']}: {len(splits['train'])} frames < batch size "
                      f"{config.train.batch_size}")

@@ -22,7 +22,6 @@ class PlanRow:
   seeds: str = "all"             # "all": the --seeds seeds; "one": seed 0 only; "two": the first two of them
   splits: tuple = ("test",)      # bin/evaluate splits ("heldout": the train frames the run held out)
   subsets: bool = False          # bin/evaluate also evaluates each modality subset (the dropout ablation's rows)
-  select_last: bool = False      # validate only at the last step: the final checkpoint, no model selection
   steps_factor: float = 1        # train this many times the plan's steps (pretraining unchanged); --quick
                                  # leaves such rows out (at the quick steps they would repeat another row)
   opt_in: bool = False           # run only with --steps_study (a steps row) or --studies (a STUDIES row), or
@@ -54,10 +53,12 @@ PLAN = (
     PlanRow("condconv-nopretrain", "condconv", "pretrain", (("pretrain.enabled", False),), seeds="one",
             steps_scale=SLOW_STEPS_SCALE),
     PlanRow("cln-nopretrain", "cln", "pretrain", (("pretrain.enabled", False),), seeds="one"),
-    # Motivation: early fusion on the first 80% of train view 0's frames (pretraining too), tested on the held-out
-    # 20% of that view and on the unseen test views; no model selection on the (unseen) validation views.
-    PlanRow("early-1view", "early", "motivation", (("data.train_views", (0,)), ("data.train_fraction", 0.8)),
-            seeds="one", splits=("test", "heldout"), select_last=True),
+    # Motivation: early fusion on train view 0 only (pretraining too): trained on the first 70% of its frames,
+    # its checkpoint selected on the next 10% (never on the unseen val views: this model is to be judged on new
+    # views, so it must not be chosen on them), tested on the last 20% (held out) and on the unseen test views.
+    PlanRow("early-1view", "early", "motivation", (("data.train_views", (0,)), ("data.train_fraction", 0.7),
+                                                   ("data.select_fraction", 0.1)),
+            seeds="one", splits=("test", "heldout")),
     # Calibration of the benchmark: early fusion on the first 80% of every train view's frames, tested on the
     # held-out 20% (the same views) and on the unseen test views. On GDTM the unseen views cost early fusion
     # about 2x its same-view error; the placement family is calibrated to that ratio (docs/FINDINGS.md). Every
@@ -128,8 +129,6 @@ def study_evals(row_name: str, seed: int, quick: bool, num_nodes: int = 3) -> tu
   return tuple(out)
 
 
-MOTIVATION_TRAIN_FRACTION = 0.8
-
 # The report's name of each main variant.
 LABELS = {
     "condconv": "FlexLoc (CondConv)", "cln": "FlexLoc-light (CLN)", "both": "CondConv + CLN",
@@ -178,8 +177,9 @@ class Run:
     # Every run of the reproduction shares one pretraining cache (files keyed by what they depend on, so the
     # variants of one seed pretrain each backbone once; train.pretrain_backbones).
     out["pretrain.cache_dir"] = os.path.join(os.path.dirname(os.path.dirname(self.workdir)), "pretrain-cache")
-    # Validation VALIDATIONS times a run, the best checkpoint on the val views selected (select_last: once).
-    out["train.eval_every"] = self.steps if self.row.select_last else max(1, self.steps // VALIDATIONS)
+    # Validation VALIDATIONS times a run, the best checkpoint selected (on the val views, unless
+    # data.select_fraction names frames of the trained views).
+    out["train.eval_every"] = max(1, self.steps // VALIDATIONS)
     out.update(dict(self.row.overrides))
     return out
 

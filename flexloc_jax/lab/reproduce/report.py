@@ -468,8 +468,7 @@ def claims(rows: dict, aggs: dict, comparisons: dict, motivation: Optional[dict]
     add(f"{name}: unseen-view 1σ coverage in {lo1:.0%}-{hi1:.0%} and 2σ in {lo2:.0%}-{hi2:.0%}",
         "missing" if c1 is None or c2 is None else f"{c1:.0%} / {c2:.0%}",
         None if c1 is None or c2 is None else bool(lo1 <= c1 <= hi1 and lo2 <= c2 <= hi2))
-  plateaus = [(r["name"], val_plateau(r.get("val_curve") or [])) for e in rows.values() for r in e["runs"]
-              if not e["row"].select_last]
+  plateaus = [(r["name"], val_plateau(r.get("val_curve") or [])) for e in rows.values() for r in e["runs"]]
   plateaus = [(n, p) for n, p in plateaus if p is not None]
   worst = max(plateaus, key=lambda np_: np_[1]["improvement_pct"]) if plateaus else None
   add(f"every run converged: its last 30% of steps improved val by less than {FLAT_MAX_PCT:g}%",
@@ -815,8 +814,11 @@ def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
           (f"; early fusion trained on all train views: {all_views['average']['mean']:.2f} cm on the unseen views"
            if all_views else "") + ". Paper: > 100 cm on a new placement vs 12.91 cm same-view.")
   tviews = list(new["views"])
-  table = [f"Trained on train view(s) {trained}: the first {100 * float(cfg.get('train_fraction', 1)):.0f}% of its frames "
-           f"(pretraining too); validated only at the last step (no model selection on the unseen validation views). "
+  train_pct, select_pct = (100 * float(cfg.get(k, d)) for k, d in (("train_fraction", 1), ("select_fraction", 0)))
+  table = [f"Trained on train view(s) {trained}: the first {train_pct:.0f}% of its frames (pretraining too); "
+           + (f"its checkpoint selected on the next {select_pct:.0f}% of them (never on the unseen validation "
+              f"views); held out: the last {100 - train_pct - select_pct:.0f}%. " if select_pct else
+              "its checkpoint selected on the validation views. ") +
            f"Mean error (cm), mean ± std over {new['seeds']} seed(s).", "",
            "| model | held-out frames of the trained view | " + " | ".join(tviews) + " | unseen test views average |",
            "|---|---|" + "---|" * (len(tviews) + 1),
