@@ -75,7 +75,7 @@ def test_select_fraction_takes_the_frames_after_the_trained_ones_for_model_selec
   sel = subsets.selection_split(cfg, split)
   assert isinstance(sel, subsets.SubsetSplit) and list(sel.indices) == [2, 4]
   cfg.data.select_fraction = 0.6
-  with pytest.raises(ValueError, match=r"select_fraction: expected in \[0, 1 - data.train_fraction = 0.5\)"):
+  with pytest.raises(ValueError, match=r"select_fraction: expected in \[0, 1 - data.train_fraction = 0.5\]"):
     subsets.train_view_parts(cfg, split)
   cfg.data.select_fraction = 0.01  # rounds to no frame of a 6-frame view
   with pytest.raises(ValueError, match="selects no frame"):

@@ -77,9 +77,9 @@ def train_view_parts(config, train_split) -> tuple[np.ndarray, np.ndarray, np.nd
   if not 0 < d.train_fraction <= 1:
     raise ValueError(f"config.data.train_fraction: expected in (0, 1], got {d.train_fraction}")
   select = float(d.get("select_fraction", 0.0))
-  if not 0 <= select < 1 - d.train_fraction + 1e-9:
+  if not 0 <= select < 1 - d.train_fraction + 1e-9:  # up to every frame after the trained ones (none held out)
     raise ValueError(f"config.data.select_fraction: expected in [0, 1 - data.train_fraction = "
-                     f"{1 - d.train_fraction:g}), got {select}")
+                     f"{1 - d.train_fraction:g}], got {select}")
   chosen = []
   for v in (d.train_views or range(len(names))):
     if isinstance(v, str) and v in names:
