@@ -1,5 +1,5 @@
-"""Two rows of the reproduction against each other and the seed spread: what the report's headline, ablation,
-training-length and study comparisons all use."""
+"""Two rows of the reproduction against each other and the seed spread: what the report's headline, pretraining,
+motivation and identity-study comparisons all use."""
 from __future__ import annotations
 
 
