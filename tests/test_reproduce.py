@@ -82,6 +82,24 @@ def test_select_fraction_takes_the_frames_after_the_trained_ones_for_model_selec
     subsets.train_view_parts(cfg, split)
 
 
+def test_holdout_blocks_cut_each_block_of_a_view_like_a_whole_view():
+  cfg = config_lib.get_config("none", "tiny")
+  split = _FakeSplit()
+  cfg.data.train_views = ("train00",)
+  cfg.data.train_fraction = 2 / 3
+  cfg.data.holdout_block_s = 0.264
+  # View 0 in time order: rows 9 7 6 4 2 0 at 0, 132, 198, 330, 462, 594 ms from its first frame, so 264 ms
+  # blocks are (9 7 6) (4 2) (0). Two thirds of each block trained on (3 -> 2, 2 -> 1, 1 -> 1 frames).
+  trained, held = subsets.train_view_frames(cfg, split)
+  np.testing.assert_array_equal(trained, [0, 4, 7, 9])
+  np.testing.assert_array_equal(held, [2, 6])
+  cfg.data.holdout_block_s = 0.0  # one block: the view's last third held out
+  np.testing.assert_array_equal(subsets.train_view_frames(cfg, split)[1], [0, 2])
+  cfg.data.holdout_block_s = -1.0
+  with pytest.raises(ValueError, match=r"holdout_block_s: expected seconds >= 0"):
+    subsets.train_view_frames(cfg, split)
+
+
 def test_plan_quick_full_overrides_and_commands(tmp_path):
   default = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False)
   assert {"early", "condconv", "cln", "both", "late", "pose_token", "cross_attention", "condconv-nodropout",
@@ -117,6 +135,7 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   assert "--config.data.train_views=(0,)" in cmd and "--config.train.num_steps=7" in cmd
   # the one-view model: 10 validations (7 steps: each), selected on its own view's next frames, not the val views
   assert "--config.train.eval_every=1" in cmd and "--config.data.select_fraction=0.1" in cmd
+  assert f"--config.data.holdout_block_s={reproduce.SAME_VIEW_BLOCK_S}" in cmd  # held out across the recording
   assert "--config.train.eval_every=1" in nodrop.train_command()  # the others: 10 validations (7 steps: each)
   assert one_view.row.splits == ("test", "heldout")
   # Params / MACs (summary.json) once per main row: its first seed's test evaluation; the others skip it.

@@ -34,13 +34,14 @@ import time
 from typing import Optional, Sequence
 
 from flexloc_jax.lab.reproduce.plan import (DEFAULT_PLACEMENT, FULL_SEEDS, PLAN, ROOT, SIZES,
-                                            SLOW_STEPS_SCALE, STEPS, PlanRow, Run, dataset_root, make_plan)
+                                            SAME_VIEW_BLOCK_S, SLOW_STEPS_SCALE, STEPS, PlanRow, Run, dataset_root,
+                                            make_plan)
 from flexloc_jax.lab.reproduce.report import (LABELS, PAPER, PAPER_SOURCE, _paper_pct, _verdict, collect, compare,
                                               mean_std, write_report)
 from flexloc_jax.lab.reproduce.runner import (LOG_NAME, SERIAL_XLA_FLAGS, STOP, _child, _fmt_s, child_env, execute,
                                               git_commit, log, run_all, run_finished)
 
-__all__ = ["DEFAULT_PLACEMENT", "dataset_root", "FULL_SEEDS", "PLAN", "ROOT", "SIZES", "SLOW_STEPS_SCALE", "STEPS", "PlanRow", "Run", "make_plan",
+__all__ = ["DEFAULT_PLACEMENT", "dataset_root", "FULL_SEEDS", "PLAN", "ROOT", "SAME_VIEW_BLOCK_S", "SIZES", "SLOW_STEPS_SCALE", "STEPS", "PlanRow", "Run", "make_plan",
            "LABELS", "PAPER", "PAPER_SOURCE", "_paper_pct", "_verdict", "collect", "compare", "mean_std",
            "write_report", "LOG_NAME", "SERIAL_XLA_FLAGS", "STOP", "_child", "child_env", "execute", "git_commit",
            "run_all", "run_finished", "reproduce"]

@@ -815,8 +815,10 @@ def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
            if all_views else "") + ". Paper: > 100 cm on a new placement vs 12.91 cm same-view.")
   tviews = list(new["views"])
   train_pct, select_pct = (100 * float(cfg.get(k, d)) for k, d in (("train_fraction", 1), ("select_fraction", 0)))
-  table = [f"Trained on train view(s) {trained}: the first {train_pct:.0f}% of its frames (pretraining too); "
-           + (f"its checkpoint selected on the next {select_pct:.0f}% of them (never on the unseen validation "
+  block_s = float(cfg.get("holdout_block_s", 0))
+  of = f"of each {block_s:g} s block of its frames" if block_s else "of its frames"
+  table = [f"Trained on train view(s) {trained}: the first {train_pct:.0f}% {of} (pretraining too); "
+           + (f"its checkpoint selected on the next {select_pct:.0f}% (never on the unseen validation "
               f"views); held out: the last {100 - train_pct - select_pct:.0f}%. " if select_pct else
               "its checkpoint selected on the validation views. ") +
            f"Mean error (cm), mean ± std over {new['seeds']} seed(s).", "",
