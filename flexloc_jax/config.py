@@ -157,9 +157,9 @@ def _data(size: str) -> ml_collections.ConfigDict:
   d.select_fraction = 0.0            # > 0: per trained view, the next fraction of its frames after the trained
                                      # ones is the validation split (model selection on the trained views, for
                                      # a run that must not select on unseen views); held out: the rest.
-  d.holdout_block_s = 0.0            # > 0: the cuts above apply to each block of this many seconds of a view
-                                     # (time order) instead of to the whole view, so that the held-out frames
-                                     # are spread over the recording rather than its end.
+  d.holdout_block_s = 0.0            # > 0: the cuts above apply to a view's blocks of this many seconds, in a
+                                     # random order fixed per view, instead of to its frames in time order, so
+                                     # that the held-out frames are spread over the recording, not its end.
   return d
 
 

@@ -82,22 +82,39 @@ def test_select_fraction_takes_the_frames_after_the_trained_ones_for_model_selec
     subsets.train_view_parts(cfg, split)
 
 
-def test_holdout_blocks_cut_each_block_of_a_view_like_a_whole_view():
+def test_holdout_blocks_cut_a_view_into_whole_blocks_in_a_fixed_random_order():
   cfg = config_lib.get_config("none", "tiny")
   split = _FakeSplit()
   cfg.data.train_views = ("train00",)
   cfg.data.train_fraction = 2 / 3
   cfg.data.holdout_block_s = 0.264
   # View 0 in time order: rows 9 7 6 4 2 0 at 0, 132, 198, 330, 462, 594 ms from its first frame, so 264 ms
-  # blocks are (9 7 6) (4 2) (0). Two thirds of each block trained on (3 -> 2, 2 -> 1, 1 -> 1 frames).
+  # blocks are (9 7 6) (4 2) (0). Two of the three blocks are trained on, one is held out, each whole.
   trained, held = subsets.train_view_frames(cfg, split)
-  np.testing.assert_array_equal(trained, [0, 4, 7, 9])
-  np.testing.assert_array_equal(held, [2, 6])
-  cfg.data.holdout_block_s = 0.0  # one block: the view's last third held out
+  blocks = [{6, 7, 9}, {2, 4}, {0}]
+  assert set(held) in blocks
+  assert set(trained) == set().union(*(b for b in blocks if b != set(held)))
+  cfg.data.holdout_block_s = 0.0  # in time order: the view's last third held out
   np.testing.assert_array_equal(subsets.train_view_frames(cfg, split)[1], [0, 2])
   cfg.data.holdout_block_s = -1.0
   with pytest.raises(ValueError, match=r"holdout_block_s: expected seconds >= 0"):
     subsets.train_view_frames(cfg, split)
+
+  class Long:  # one view of 300 frames at 66 ms, rows in a shuffled order
+    view_names = ["train00"]
+    cache_dir = "fake"
+    arrays = {"view": np.zeros(300, np.int64), "timestamp": np.random.default_rng(0).permutation(300) * 66}
+
+  cfg.data.train_fraction, cfg.data.select_fraction, cfg.data.holdout_block_s = 0.7, 0.1, 0.66  # 10 frames
+  parts = subsets.train_view_parts(cfg, Long)
+  block_of = Long.arrays["timestamp"] // 660
+  got = [sorted(set(block_of[p])) for p in parts]
+  assert [len(g) for g in got] == [21, 3, 6] and sorted(sum(got, [])) == list(range(30))  # 70/10/20% of blocks
+  assert [len(p) for p in parts] == [210, 30, 60]  # every frame of a block in one part
+  gaps = np.diff(got[2])
+  assert len(set(gaps)) > 1, got[2]  # not every k-th block: a lap-length block would alias the track
+  cfg.seed = 7  # the split is the same for every training seed
+  assert all(np.array_equal(a, b) for a, b in zip(parts, subsets.train_view_parts(cfg, Long)))
 
 
 def test_plan_quick_full_overrides_and_commands(tmp_path):

@@ -62,18 +62,22 @@ class _SubsetArrays(collections.abc.Mapping):
     return len(self._arrays)
 
 
+HOLDOUT_BLOCK_SEED = 20240   # The blocks' order (data.holdout_block_s): one fixed draw per view.
+
+
 def train_view_parts(config, train_split) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(trained rows, selection rows, held-out rows) of the train split under `data.train_views`,
   `data.train_fraction` and `data.select_fraction`.
 
   The trained views are `data.train_views` (indices within the split or view names; () = all). Each view's
-  frames in time order form one block, or with `data.holdout_block_s` > 0 consecutive blocks of that many
-  seconds. Each block is cut at `train_fraction`: its first part is trained on, the next `select_fraction` of
-  its frames form the selection rows (model selection on the trained views, in place of the val views), and
-  the rest is held out (bin/evaluate --split=heldout). One block holds out the end of the view, a time the car
-  may spend where its earlier frames rarely had it; short blocks hold out frames spread over the whole
-  recording, so the held-out frames test the trained placement over the positions it trained on. The
-  defaults train on every row and hold out none.
+  frames in time order are cut at `train_fraction`: the first part is trained on, the next `select_fraction`
+  of its frames form the selection rows (model selection on the trained views, in place of the val views),
+  and the rest is held out (bin/evaluate --split=heldout). The end of a view is a time the car may spend
+  where its earlier frames rarely had it. With `data.holdout_block_s` > 0 the view is instead cut into blocks
+  of that many seconds, and the cuts apply to the blocks in a random order: the held-out frames are then
+  spread over the recording, where the car's other passes trained the model. A random order, not every k-th
+  block, because a block length commensurate with a lap of the track would hold out the same stretch of track
+  on every lap. The defaults train on every row and hold out none.
   """
   d = config.data
   names = list(train_split.view_names)
@@ -98,22 +102,28 @@ def train_view_parts(config, train_split) -> tuple[np.ndarray, np.ndarray, np.nd
                      f"{tuple(d.train_views)}: pretraining would see untrained views")
   block_ms = 1000 * float(d.get("holdout_block_s", 0.0))
   if not block_ms >= 0:
-    raise ValueError(f"config.data.holdout_block_s: expected seconds >= 0 (0: one block per view), got "
+    raise ValueError(f"config.data.holdout_block_s: expected seconds >= 0 (0: the view in time order), got "
                      f"{d.holdout_block_s}")
   timestamp = np.asarray(train_split.arrays["timestamp"][:])
   trained, selected, held_out = [], [], []
   for v in sorted(set(chosen)):
     rows = np.nonzero(view == v)[0]
     rows = rows[np.argsort(timestamp[rows], kind="stable")]
-    # Consecutive blocks of `holdout_block_s` seconds from the view's first frame (the whole view when 0).
-    block = (timestamp[rows] - timestamp[rows[0]]) // block_ms if block_ms and len(rows) else np.zeros(len(rows))
-    for b in np.unique(block):
-      part = rows[block == b]
-      cut = len(part) if d.train_fraction >= 1 else int(round(d.train_fraction * len(part)))
-      end = min(len(part), cut + int(round(select * len(part))))
-      trained.append(part[:cut])
-      selected.append(part[cut:end])
-      held_out.append(part[end:])
+    if block_ms and len(rows):
+      # Blocks of `holdout_block_s` seconds from the view's first frame, in an order drawn once per view (the
+      # same for every config.seed, so that seeds differ in training only), cut at the fractions of blocks.
+      block = (timestamp[rows] - timestamp[rows[0]]) // block_ms
+      ids = np.unique(block)
+      ids = ids[np.random.default_rng([HOLDOUT_BLOCK_SEED, v]).permutation(len(ids))]
+      cut = int(round(d.train_fraction * len(ids)))
+      end = min(len(ids), cut + int(round(select * len(ids))))
+      parts = [rows[np.isin(block, ids[a:b])] for a, b in ((0, cut), (cut, end), (end, len(ids)))]
+    else:
+      cut = len(rows) if d.train_fraction >= 1 else int(round(d.train_fraction * len(rows)))
+      end = min(len(rows), cut + int(round(select * len(rows))))
+      parts = [rows[:cut], rows[cut:end], rows[end:]]
+    for out, part in zip((trained, selected, held_out), parts):
+      out.append(part)
   cat = lambda parts: np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
   if select and not sum(len(p) for p in selected):
     raise ValueError(f"config.data.select_fraction={select}: selects no frame of the trained views")

@@ -36,11 +36,12 @@ class PlanRow:
 # (docs/FINDINGS.md). CondConv's ablation, placement and identity rows train as long as its main row, so that
 # each compares with it at equal steps.
 SLOW_STEPS_SCALE = 1.5
-# The same-view rows hold out the end of every block of this many seconds of a view (data.holdout_block_s):
-# shorter than a lap of the track, so each held-out stretch shows the car where the view's other laps trained it,
-# and the same-view error measures a placement over the positions it was trained on. The tail of a whole view
-# held out a stretch of the track its earlier frames rarely covered (docs/FINDINGS.md).
-SAME_VIEW_BLOCK_S = 5.0
+# The same-view rows hold out blocks of this many seconds of a view, drawn at random (data.holdout_block_s):
+# long against a frame (30 frames) and short against a lap of the track, so that the car's other passes trained
+# the model where each held-out block shows it, and the same-view error measures a placement over the positions
+# it was trained on. The end of a view, held out whole, showed a stretch of track its earlier frames rarely
+# covered (docs/FINDINGS.md).
+SAME_VIEW_BLOCK_S = 2.0
 
 PLAN = (
     # Table I, the CDF and the overhead table: every variant with the paper's training recipe.
@@ -59,17 +60,17 @@ PLAN = (
             steps_scale=SLOW_STEPS_SCALE),
     PlanRow("cln-nopretrain", "cln", "pretrain", (("pretrain.enabled", False),), seeds="one"),
     # Motivation: early fusion on train view 0 only (pretraining too). Its frames are cut into blocks of
-    # SAME_VIEW_BLOCK_S; of each block the first 70% is trained on, the next 10% selects the checkpoint (never the
-    # unseen val views: this model is to be judged on new views, so it must not be chosen on them), and the last
-    # 20% is held out. It is tested on the held-out frames and on the unseen test views.
+    # SAME_VIEW_BLOCK_S: 70% of them are trained on, 10% select the checkpoint (never the unseen val views: this
+    # model is to be judged on new views, so it must not be chosen on them), 20% are held out. It is tested on
+    # the held-out frames and on the unseen test views.
     PlanRow("early-1view", "early", "motivation", (("data.train_views", (0,)), ("data.train_fraction", 0.7),
                                                    ("data.select_fraction", 0.1),
                                                    ("data.holdout_block_s", SAME_VIEW_BLOCK_S)),
             seeds="one", splits=("test", "heldout")),
-    # Calibration of the benchmark: early fusion on the first 80% of each SAME_VIEW_BLOCK_S block of every train
-    # view, tested on the held-out 20% of each block (the same views) and on the unseen test views. On GDTM the
-    # unseen views cost early fusion about 2x its same-view error; the placement family is calibrated to that
-    # ratio (docs/FINDINGS.md). Every seed: one seed's same-view error is too noisy a denominator.
+    # Calibration of the benchmark: early fusion on 80% of the SAME_VIEW_BLOCK_S blocks of every train view,
+    # tested on the other 20% (the same views) and on the unseen test views. On GDTM the unseen views cost early
+    # fusion about 2x its same-view error; the placement family is calibrated to that ratio (docs/FINDINGS.md).
+    # Every seed: one seed's same-view error is too noisy a denominator.
     PlanRow("early-sameview", "early", "calibration", (("data.train_fraction", 0.8),
                                                        ("data.holdout_block_s", SAME_VIEW_BLOCK_S)),
             splits=("test", "heldout")),
