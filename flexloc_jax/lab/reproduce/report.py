@@ -816,10 +816,15 @@ def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
   tviews = list(new["views"])
   train_pct, select_pct = (100 * float(cfg.get(k, d)) for k, d in (("train_fraction", 1), ("select_fraction", 0)))
   block_s = float(cfg.get("holdout_block_s", 0))
-  of = f"of each {block_s:g} s block of its frames" if block_s else "of its frames"
-  table = [f"Trained on train view(s) {trained}: the first {train_pct:.0f}% {of} (pretraining too); "
-           + (f"its checkpoint selected on the next {select_pct:.0f}% (never on the unseen validation "
-              f"views); held out: the last {100 - train_pct - select_pct:.0f}%. " if select_pct else
+  held_pct = 100 - train_pct - select_pct
+  if block_s:  # subsets.train_view_parts: the cuts apply to the view's blocks in a random order
+    parts = (f"{train_pct:.0f}% of its {block_s:g} s blocks, drawn at random (pretraining too); ",
+             f"its checkpoint selected on {select_pct:.0f}% of them", f"the other {held_pct:.0f}%")
+  else:
+    parts = (f"the first {train_pct:.0f}% of its frames (pretraining too); ",
+             f"its checkpoint selected on the next {select_pct:.0f}%", f"the last {held_pct:.0f}%")
+  table = [f"Trained on train view(s) {trained}: {parts[0]}"
+           + (f"{parts[1]} (never on the unseen validation views); held out: {parts[2]}. " if select_pct else
               "its checkpoint selected on the validation views. ") +
            f"Mean error (cm), mean ± std over {new['seeds']} seed(s).", "",
            "| model | held-out frames of the trained view | " + " | ".join(tviews) + " | unseen test views average |",
