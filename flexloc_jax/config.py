@@ -130,6 +130,8 @@ def _data(size: str) -> ml_collections.ConfigDict:
   d.sim_preset = size                # Simulator preset used when simulating (tiny | cpu | paper).
   d.sim_seed = 0                     # Simulator seed used when simulating.
   d.sim_placement = "sectors"        # Simulator node placement (sectors | uniform: sim/simulate.py PLACEMENTS).
+  d.sim_one_train_placement = False  # Simulate every train view at the first one's placement (repeated trials
+                                     # of one viewpoint: the train split is one view; val and test unchanged).
   d.cache_dir = ""                   # Preprocessed cache location; "" means `<root>/.cache`.
   d.num_nodes = 3                    # Sensor nodes per view (GDTM node_1..node_3).
   d.modalities = ("camera", "depth", "audio", "radar")  # Order of the M axis everywhere (reference order).

@@ -205,6 +205,13 @@ def test_another_placement_gets_its_own_dataset_and_the_runs_name_it(tmp_path):
   assert "--config.data.sim_placement=uniform" in uniform and f"--config.data.root={root}" in uniform
   default = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early"])[0].train_command()
   assert not any("sim_placement" in a or "data.root" in a for a in default)
+  # The motivation row trains on its own dataset: the plan's, every train view at one placement.
+  one = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early-1view"])[0].overrides()
+  assert one["data.root"] == os.path.join(reproduce.ROOT, "data", "synthetic-cpu-oneplacement")
+  assert one["data.sim_one_train_placement"] is True
+  one = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early-1view"], data_root=root,
+                            placement="uniform")[0].overrides()
+  assert one["data.root"] == f"{root}-oneplacement" and one["data.sim_placement"] == "uniform"
 
 
 def test_compare_and_spread():

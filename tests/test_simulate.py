@@ -402,6 +402,34 @@ def test_refuses_to_overwrite_and_leaves_nothing_on_failure(tiny_dataset, tmp_pa
   assert os.listdir(tmp_path) == []
 
 
+def test_one_train_placement_records_every_train_view_at_the_first_ones_and_keeps_val_and_test(tiny_dataset,
+                                                                                                  tmp_path):
+  from flexloc_jax import config as config_lib
+  from flexloc_jax.data.pipeline import open_split
+  base, one = simulate.sample_views("tiny", 5), simulate.sample_views("tiny", 5, one_train_placement=True)
+  assert [v.name for v in one] == [v.name for v in base]
+  for a, b in zip(base, one):
+    if b.split == "train":  # the first train view's nodes; its own motion, lighting, car and times
+      assert b.nodes == base[0].nodes and dataclasses.replace(b, nodes=a.nodes) == a
+    else:
+      assert b == a
+  out, _ = tiny_dataset
+  again = tmp_path / "one"
+  simulate.simulate_dataset(again, "tiny", seed=5, progress=False, one_train_placement=True)
+  a, b = _all_datasets(out), _all_datasets(again)
+  for k in a:  # the val and test splits are the default dataset's, to the byte
+    if not k[0].startswith("train"):
+      assert np.asarray(a[k]).tobytes() == np.asarray(b[k]).tobytes(), k
+  assert json.load(open(again / "views.json"))["one_train_placement"] is True
+  # The reader groups frames into views by their node poses: the train split is one view of every recording.
+  data = config_lib.get_config("none", "tiny").data
+  train = open_split(str(again / "train"), data, str(tmp_path / "cache"), progress=False)
+  assert train.view_names == ["train00"] and len(train) == 4 * 24
+  simulate.check_placement(str(again), "sectors", one_train_placement=True)
+  with pytest.raises(ValueError, match="one_train_placement=True.*sim_one_train_placement=True"):
+    simulate.check_placement(str(again), "sectors")
+
+
 def test_show_frames_writes_a_png(tiny_dataset, tmp_path):
   from flexloc_jax.sim import show as sim_show
   out, _ = tiny_dataset

@@ -129,21 +129,27 @@ def get_placement(placement: str) -> Placement:
   return PLACEMENTS[placement]
 
 
-def check_placement(root: str, placement: str) -> None:
+def check_placement(root: str, placement: str, one_train_placement: bool = False) -> None:
   """Refuses a simulated dataset at `root` whose views.json records another placement than `placement`
-  (one written before placements existed was 'uniform'). Roots without views.json (real GDTM) pass."""
+  (one written before placements existed was 'uniform'), or train views other than `one_train_placement`
+  asks. Roots without views.json (real GDTM) pass."""
   path = os.path.join(root, "views.json")
   if not os.path.isfile(path):
     return
   try:
     with open(path) as fh:
-      recorded = json.load(fh).get("placement", "uniform")
+      doc = json.load(fh)
+    recorded, one = doc.get("placement", "uniform"), bool(doc.get("one_train_placement", False))
   except (OSError, ValueError, AttributeError) as e:
     raise ValueError(f"{path}: unreadable views.json ({e})") from None
   if recorded != placement:
     raise ValueError(f"{root}: simulated with placement {recorded!r} (views.json), but data.sim_placement is "
                      f"{placement!r}; remove the directory to simulate it again, or set "
                      f"--config.data.sim_placement={recorded}")
+  if one != bool(one_train_placement):
+    raise ValueError(f"{root}: simulated with one_train_placement={one} (views.json), but "
+                     f"data.sim_one_train_placement is {bool(one_train_placement)}; remove the directory to "
+                     f"simulate it again, or set --config.data.sim_one_train_placement={one}")
 NODE_MAT_CLEARANCE_M = 0.2          # Nodes stand at least this far outside the mats ...
 NODE_WALL_CLEARANCE_M = 0.3         # ... and this far from the walls.
 DROPOUT_FRAMES_MEAN = 600.0         # Mocap dropouts: on average one event per this many frames ...
@@ -320,11 +326,21 @@ def check_dissimilarity(views: Sequence[ViewSpec]) -> dict:
   return out
 
 
-def sample_views(preset: str = "cpu", seed: int = 0, placement: str = DEFAULT_PLACEMENT) -> list[ViewSpec]:
+def sample_views(preset: str = "cpu", seed: int = 0, placement: str = DEFAULT_PLACEMENT,
+                 one_train_placement: bool = False) -> list[ViewSpec]:
   """The dataset's view plan (no rendering): train, then val, then test views, satisfying the rule, their
   nodes placed by `placement` (PLACEMENTS). Deterministic in its arguments, so computed once per process
-  (the rejection sampling takes seconds at the `cpu` preset's narrow sectors)."""
-  return list(_sample_views(preset, seed, placement, PLACEMENTS.get(placement)))
+  (the rejection sampling takes seconds at the `cpu` preset's narrow sectors).
+
+  `one_train_placement`: every train view records the first train view's placement (GDTM's repeated trials
+  of one viewpoint: the motion, lighting and car of each are its own), so the train split is one view with
+  the frames of all of them. The val and test views are the same as without it.
+  """
+  views = list(_sample_views(preset, seed, placement, PLACEMENTS.get(placement)))
+  if one_train_placement:
+    first = next(v for v in views if v.split == "train")
+    views = [dataclasses.replace(v, nodes=first.nodes) if v.split == "train" else v for v in views]
+  return views
 
 
 @functools.lru_cache(maxsize=16)
@@ -646,7 +662,8 @@ def _remove_stale_tmp(parent: str, name: str) -> None:
 
 
 def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool = True,
-                     workers: int | None = None, placement: str = DEFAULT_PLACEMENT) -> dict:
+                     workers: int | None = None, placement: str = DEFAULT_PLACEMENT,
+                     one_train_placement: bool = False) -> dict:
   """Simulates a whole dataset into `out_dir` (train/ val/ test/ + views.json); returns a summary dict.
 
   Builds into a hidden temporary sibling and renames it at the end, so an interrupted run leaves nothing
@@ -659,7 +676,7 @@ def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool
   _remove_stale_tmp(*os.path.split(out_dir))  # a killed earlier run's, also when this one is refused below
   if os.path.lexists(out_dir):
     raise FileExistsError(f"{out_dir}: already exists; refusing to overwrite it (remove it or choose another --out)")
-  views = sample_views(preset, seed, placement)
+  views = sample_views(preset, seed, placement, one_train_placement)
   min_dist = check_dissimilarity(views)
   parent, name = os.path.split(out_dir)
   os.makedirs(parent, exist_ok=True)
@@ -716,6 +733,7 @@ def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool
         "seed": int(seed),
         "preset": preset,
         "placement": placement,
+        "one_train_placement": bool(one_train_placement),
         "dissimilarity_rule": DISSIMILARITY_RULE,
         "camera_hw": list(p.camera_hw),              # As stored in the dataset.
         "depth_hw": list(p.depth_hw),
@@ -742,7 +760,8 @@ def simulate_dataset(out_dir, preset: str = "cpu", seed: int = 0, progress: bool
     return max(vals) if vals else None
 
   return {
-      "out_dir": out_dir, "preset": preset, "placement": placement, "seed": int(seed), "workers": workers,
+      "out_dir": out_dir, "preset": preset, "placement": placement, "one_train_placement": bool(one_train_placement),
+      "seed": int(seed), "workers": workers,
       "views": {s: p.views[s] for s in SPLITS},
       "frames": {s: sum(v.num_frames for v in views if v.split == s) for s in SPLITS},
       "seconds": round(wall, 2), "frames_per_s": round(total_frames / wall, 1),

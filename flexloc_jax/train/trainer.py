@@ -105,7 +105,7 @@ def resolve_data_root(config) -> str:
   root = os.path.abspath(d.root)
   if all(os.path.isdir(os.path.join(root, s)) for s in SPLITS):
     if d.simulate_if_missing:
-      simulate.check_placement(root, d.sim_placement)
+      simulate.check_placement(root, d.sim_placement, d.get("sim_one_train_placement", False))
     return root
   if os.path.exists(root) and not d.simulate_if_missing:
     missing = [s for s in SPLITS if not os.path.isdir(os.path.join(root, s))]
@@ -116,7 +116,8 @@ def resolve_data_root(config) -> str:
     raise FileExistsError(f"config.data.root: {root} exists but is not a complete dataset (train/ val/ test/)")
   log(f"data: {root} is absent; simulating the synthetic '{d.sim_preset}' dataset (seed {d.sim_seed})")
   try:
-    simulate.simulate_dataset(root, preset=d.sim_preset, seed=d.sim_seed, progress=True, placement=d.sim_placement)
+    simulate.simulate_dataset(root, preset=d.sim_preset, seed=d.sim_seed, progress=True, placement=d.sim_placement,
+                              one_train_placement=d.get("sim_one_train_placement", False))
   except FileExistsError:
     pass  # Another process finished the same simulation first.
   return root

@@ -29,6 +29,8 @@ class PlanRow:
   quick: bool = True             # --quick keeps this row (False: a row whose code another quick row covers)
   steps_scale: float = 1.0       # a slow learner's share of the plan's steps (every mode, --steps included):
                                  # the budget goes where the val curve had not flattened (docs/FINDINGS.md)
+  one_placement: bool = False    # train on the plan's dataset simulated with every train view at the first
+                                 # one's placement (data.sim_one_train_placement; its own root, <root>-oneplacement)
 
 
 # Late fusion and CondConv + CLN were still improving on val over the last 30% of the steps, in every seed,
@@ -59,14 +61,16 @@ PLAN = (
     PlanRow("condconv-nopretrain", "condconv", "pretrain", (("pretrain.enabled", False),), seeds="one",
             steps_scale=SLOW_STEPS_SCALE),
     PlanRow("cln-nopretrain", "cln", "pretrain", (("pretrain.enabled", False),), seeds="one"),
-    # Motivation: early fusion on train view 0 only (pretraining too). Its frames are cut into blocks of
-    # SAME_VIEW_BLOCK_S: 70% of them are trained on, 10% select the checkpoint (never the unseen val views: this
-    # model is to be judged on new views, so it must not be chosen on them), 20% are held out. It is tested on
-    # the held-out frames and on the unseen test views.
+    # Motivation: early fusion trained on one viewpoint (pretraining too), recorded as often as the train split
+    # has views (one_placement: GDTM's repeated trials of a view), so that it has as many frames as the models
+    # trained on every placement; one recording of 25 s is memorised, not learned (docs/FINDINGS.md). Its
+    # frames are cut into blocks of SAME_VIEW_BLOCK_S: 70% of them are trained on, 10% select the checkpoint
+    # (never the unseen val views: this model is to be judged on new views, so it must not be chosen on them),
+    # 20% are held out. It is tested on the held-out frames and on the unseen test views (the plan's own).
     PlanRow("early-1view", "early", "motivation", (("data.train_views", (0,)), ("data.train_fraction", 0.7),
                                                    ("data.select_fraction", 0.1),
                                                    ("data.holdout_block_s", SAME_VIEW_BLOCK_S)),
-            seeds="one", splits=("test", "heldout")),
+            seeds="one", splits=("test", "heldout"), one_placement=True),
     # Calibration of the benchmark: early fusion on 80% of the SAME_VIEW_BLOCK_S blocks of every train view,
     # tested on the other 20% (the same views) and on the unseen test views. On GDTM the unseen views cost early
     # fusion about 2x its same-view error; the placement family is calibrated to that ratio (docs/FINDINGS.md).
@@ -184,6 +188,9 @@ class Run:
       out["data.root"] = self.data_root
     if self.placement != DEFAULT_PLACEMENT:
       out["data.sim_placement"] = self.placement
+    if self.row.one_placement:
+      out["data.root"] = f"{self.data_root or dataset_root(self.size, self.placement, default=True)}-oneplacement"
+      out["data.sim_one_train_placement"] = True
     # Every run of the reproduction shares one pretraining cache (files keyed by what they depend on, so the
     # variants of one seed pretrain each backbone once; train.pretrain_backbones).
     out["pretrain.cache_dir"] = os.path.join(os.path.dirname(os.path.dirname(self.workdir)), "pretrain-cache")
@@ -271,14 +278,16 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
 
 
 
-def dataset_root(size: str, placement: str, data_root: Optional[str] = None) -> Optional[str]:
+def dataset_root(size: str, placement: str, data_root: Optional[str] = None, default: bool = False) -> Optional[str]:
   """The runs' dataset root: `data_root` (absolute), else for a placement other than the default its own
-  data/synthetic-<size>-<placement> (a root holds one placement), else None (the config's data.root)."""
+  data/synthetic-<size>-<placement> (a root holds one placement), else None (the config's data.root), or with
+  `default` the config's data.root itself (data/synthetic-<size>)."""
   from flexloc_jax.sim.simulate import PLACEMENTS
   if placement not in PLACEMENTS:
     raise ValueError(f"--placement={placement}: expected one of {', '.join(PLACEMENTS)}")
-  if not data_root and placement != DEFAULT_PLACEMENT:
-    data_root = os.path.join(ROOT, "data", f"synthetic-{size}-{placement}")
+  if not data_root and (placement != DEFAULT_PLACEMENT or default):
+    data_root = os.path.join(ROOT, "data", f"synthetic-{size}" + ("" if placement == DEFAULT_PLACEMENT else
+                                                                 f"-{placement}"))
   return os.path.abspath(data_root) if data_root else None
 
 

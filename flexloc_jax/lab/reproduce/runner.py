@@ -226,13 +226,17 @@ def execute(run: Run, env: dict) -> dict:
   return rec | {"skipped": not ran}
 
 
-def prepare_data(size: str, data_root: Optional[str], env: dict, placement: str = DEFAULT_PLACEMENT) -> float:
-  """Simulates (if absent) and caches the size's default dataset in a child process; its wall seconds."""
+def prepare_data(size: str, data_root: Optional[str], env: dict, placement: str = DEFAULT_PLACEMENT,
+                 one_train_placement: bool = False) -> float:
+  """Simulates (if absent) and caches the size's default dataset (or its one-train-placement variant) in a
+  child process; its wall seconds."""
   code = ("import sys; from flexloc_jax import config; from flexloc_jax.train import trainer; "
           "c = config.get_config('none', sys.argv[1]); c.data.root = sys.argv[2] or c.data.root; "
-          "c.data.sim_placement = sys.argv[3]; trainer.open_splits(c, trainer.resolve_data_root(c))")
+          "c.data.sim_placement = sys.argv[3]; c.data.sim_one_train_placement = sys.argv[4] == '1'; "
+          "trainer.open_splits(c, trainer.resolve_data_root(c))")
   t0 = time.time()
-  proc = subprocess.run([sys.executable, "-c", code, size, data_root or "", placement], cwd=ROOT, env=env,
+  proc = subprocess.run([sys.executable, "-c", code, size, data_root or "", placement,
+                         "1" if one_train_placement else "0"], cwd=ROOT, env=env,
                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   if proc.returncode != 0:
     tail = [line for line in proc.stdout.splitlines() if line.strip()][-1:] or ["no output"]
@@ -261,6 +265,8 @@ def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", dat
     return {"runs": results, "data_wall_s": 0.0}
   log(f"reproduce: {len(todo)} of {len(runs)} runs to do, {jobs} at a time; data first")
   data_wall = prepare_data(size, data_root, env, placement)
+  for root in sorted({r.overrides()["data.root"] for r in todo if r.row.one_placement}):
+    data_wall += prepare_data(size, root, env, placement, one_train_placement=True)
   log(f"reproduce: data ready ({_fmt_s(data_wall)})")
   t0 = time.time()
   lock = threading.Lock()
