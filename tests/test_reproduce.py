@@ -584,3 +584,12 @@ def test_studies_tables_and_figures_come_from_their_evaluations(tmp_path):
   assert text.count("| Constant (train mean") >= 5 + 1  # every study table, and Table I
   for name in studies.FIGURES.values():
     assert f"]({name})" in text and os.path.getsize(os.path.join(out, name)) > 1000
+
+
+def test_holdout_coverage_measures_the_distance_to_the_nearest_trained_position_of_the_same_view():
+  from flexloc_jax.lab import holdout_coverage
+  target = np.array([[0.0, 0.0], [10.0, 0.0], [3.0, 4.0], [100.0, 0.0], [0.0, 0.0], [50.0, 0.0]])
+  view = np.array([0, 0, 0, 1, 1, 1])
+  # View 0: frame 2 is 5 cm from frame 0; view 1: frame 5 is 50 cm from frame 4 (not view 0's frames).
+  d = holdout_coverage.nearest_trained_cm(target, view, trained=np.array([0, 1, 4]), held=np.array([2, 5]))
+  np.testing.assert_allclose(d, [5.0, 50.0])
