@@ -798,9 +798,9 @@ def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
   new = aggs["early-1view"]
   all_views = aggs.get("early")
   cfg = e["runs"][0]["config"].get("data", {})
-  trained = ", ".join(same["views"]) + f" (data.train_views={tuple(cfg.get('train_views') or ())})"
-  if cfg.get("sim_one_train_placement"):  # every train view simulated at the first one's placement
-    trained += ", every train recording at its placement (data.sim_one_train_placement)"
+  one = ("; every train recording at its placement, data.sim_one_train_placement"  # simulate.sample_views
+         if cfg.get("sim_one_train_placement") else "")
+  trained = ", ".join(same["views"]) + f" (data.train_views={tuple(cfg.get('train_views') or ())}{one})"
   c = compare(same, new)  # "same" better than "new" by c's improvement
   ratio = new["average"]["mean"] / same["average"]["mean"] if same["average"]["mean"] else None
   if c["beyond_spread"] is None:
