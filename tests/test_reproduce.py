@@ -99,6 +99,9 @@ def test_holdout_blocks_cut_a_view_into_whole_blocks_in_a_fixed_random_order():
   cfg.data.holdout_block_s = -1.0
   with pytest.raises(ValueError, match=r"holdout_block_s: expected seconds >= 0"):
     subsets.train_view_frames(cfg, split)
+  cfg.data.holdout_block_s = 1.0  # one block: two thirds of it round to all of it, nothing held out
+  with pytest.raises(ValueError, match=r"holds out no frame of the trained views \(too few blocks"):
+    subsets.train_view_frames(cfg, split)
 
   class Long:  # one view of 300 frames at 66 ms, rows in a shuffled order
     view_names = ["train00"]
@@ -152,7 +155,7 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   assert "--config.data.train_views=(0,)" in cmd and "--config.train.num_steps=7" in cmd
   # the one-view model: 10 validations (7 steps: each), selected on its own view's next frames, not the val views
   assert "--config.train.eval_every=1" in cmd and "--config.data.select_fraction=0.1" in cmd
-  assert f"--config.data.holdout_block_s={reproduce.SAME_VIEW_BLOCK_S}" in cmd  # held out across the recording
+  assert f"--config.data.holdout_block_s={reproduce.SAME_VIEW_BLOCK_S['cpu']}" in cmd  # across the recording
   assert "--config.train.eval_every=1" in nodrop.train_command()  # the others: 10 validations (7 steps: each)
   assert one_view.row.splits == ("test", "heldout")
   # Params / MACs (summary.json) once per main row: its first seed's test evaluation; the others skip it.

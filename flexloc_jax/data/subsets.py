@@ -127,6 +127,11 @@ def train_view_parts(config, train_split) -> tuple[np.ndarray, np.ndarray, np.nd
   cat = lambda parts: np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
   if select and not sum(len(p) for p in selected):
     raise ValueError(f"config.data.select_fraction={select}: selects no frame of the trained views")
+  if d.train_fraction + select < 1 - 1e-9 and not sum(len(p) for p in held_out):
+    raise ValueError(f"config.data.train_fraction={d.train_fraction:g} with select_fraction={select:g} holds out "
+                     f"no frame of the trained views" + (f" (too few blocks of data.holdout_block_s="
+                                                        f"{d.holdout_block_s:g} s in a view: shorter blocks)"
+                                                        if block_ms else ""))
   return cat(trained), cat(selected), cat(held_out)
 
 

@@ -97,7 +97,8 @@ def open_eval_split(config, split: str, data_root: Optional[str] = None, cache_d
     full = open_eval_split(config, "train", data_root, cache_dir)
     rows = train_view_frames(config, full)[1]
     if not len(rows):
-      raise ValueError("--split=heldout: the run holds out no frames (config.data.train_fraction is 1)")
+      raise ValueError("--split=heldout: the run holds out no frames (config.data.train_fraction and "
+                       "select_fraction take every frame of the trained views)")
     return SubsetSplit(full, rows)
   split_dir = os.path.join(root, split)
   if not os.path.isdir(split_dir):

@@ -31,6 +31,8 @@ class PlanRow:
                                  # the budget goes where the val curve had not flattened (docs/FINDINGS.md)
   one_placement: bool = False    # train on the plan's dataset simulated with every train view at the first
                                  # one's placement (data.sim_one_train_placement; its own root, <root>-oneplacement)
+  same_view_blocks: bool = False  # the cuts of data.train_fraction / select_fraction apply to blocks of
+                                  # SAME_VIEW_BLOCK_S[size] (data.holdout_block_s)
 
 
 # Late fusion and CondConv + CLN were still improving on val over the last 30% of the steps, in every seed,
@@ -43,7 +45,7 @@ SLOW_STEPS_SCALE = 1.5
 # the model where each held-out block shows it, and the same-view error measures a placement over the positions
 # it was trained on. The end of a view, held out whole, showed a stretch of track its earlier frames rarely
 # covered (docs/FINDINGS.md).
-SAME_VIEW_BLOCK_S = 2.0
+SAME_VIEW_BLOCK_S = {"tiny": 0.2, "cpu": 2.0, "paper": 2.0}  # per size (tiny views are 1.6 s long)
 
 PLAN = (
     # Table I, the CDF and the overhead table: every variant with the paper's training recipe.
@@ -68,16 +70,14 @@ PLAN = (
     # (never the unseen val views: this model is to be judged on new views, so it must not be chosen on them),
     # 20% are held out. It is tested on the held-out frames and on the unseen test views (the plan's own).
     PlanRow("early-1view", "early", "motivation", (("data.train_views", (0,)), ("data.train_fraction", 0.7),
-                                                   ("data.select_fraction", 0.1),
-                                                   ("data.holdout_block_s", SAME_VIEW_BLOCK_S)),
-            seeds="one", splits=("test", "heldout"), one_placement=True),
+                                                   ("data.select_fraction", 0.1)),
+            seeds="one", splits=("test", "heldout"), one_placement=True, same_view_blocks=True),
     # Calibration of the benchmark: early fusion on 80% of the SAME_VIEW_BLOCK_S blocks of every train view,
     # tested on the other 20% (the same views) and on the unseen test views. On GDTM the unseen views cost early
     # fusion about 2x its same-view error; the placement family is calibrated to that ratio (docs/FINDINGS.md).
     # Every seed: one seed's same-view error is too noisy a denominator.
-    PlanRow("early-sameview", "early", "calibration", (("data.train_fraction", 0.8),
-                                                       ("data.holdout_block_s", SAME_VIEW_BLOCK_S)),
-            splits=("test", "heldout")),
+    PlanRow("early-sameview", "early", "calibration", (("data.train_fraction", 0.8),), splits=("test", "heldout"),
+            same_view_blocks=True),
     # Training length: early fusion and CLN at 3x the steps. At the plan's steps CLN had not separated from
     # early fusion; is it undertrained (CLN's pose pathway, two scalars per norm, learns slowly)?
     # Opt-in (--steps_study).
@@ -188,6 +188,8 @@ class Run:
       out["data.root"] = self.data_root
     if self.placement != DEFAULT_PLACEMENT:
       out["data.sim_placement"] = self.placement
+    if self.row.same_view_blocks:
+      out["data.holdout_block_s"] = SAME_VIEW_BLOCK_S[self.size]
     if self.row.one_placement:
       out["data.root"] = f"{self.data_root or dataset_root(self.size, self.placement, default=True)}-oneplacement"
       out["data.sim_one_train_placement"] = True
