@@ -210,11 +210,19 @@ def test_another_placement_gets_its_own_dataset_and_the_runs_name_it(tmp_path):
   assert not any("sim_placement" in a or "data.root" in a for a in default)
   # The motivation row trains on its own dataset: the plan's, every train view at one placement.
   one = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early-1view"])[0].overrides()
-  assert one["data.root"] == os.path.join(reproduce.ROOT, "data", "synthetic-cpu-oneplacement")
-  assert one["data.sim_one_train_placement"] is True
-  one = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early-1view"], data_root=root,
+  assert one["data.root"] == "data/synthetic-cpu-oneplacement"  # relative, as the config's data.root
+  assert one["data.sim_one_train_placement"] is True and "data.sim_seed" not in one
+  absent = str(tmp_path / "not-yet")  # simulated later by the runner, with the config's simulator settings
+  one = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early-1view"], data_root=absent,
                             placement="uniform")[0].overrides()
-  assert one["data.root"] == f"{root}-oneplacement" and one["data.sim_placement"] == "uniform"
+  assert one["data.root"] == f"{absent}-oneplacement" and one["data.sim_placement"] == "uniform"
+  sim = tmp_path / "sim"  # a simulated root: its variant is simulated with the same preset and seed
+  sim.mkdir()
+  (sim / "views.json").write_text(json.dumps({"preset": "tiny", "seed": 4, "views": []}))
+  one = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early-1view"], data_root=str(sim))
+  assert (one[0].overrides()["data.sim_preset"], one[0].overrides()["data.sim_seed"]) == ("tiny", 4)
+  (sim / "views.json").unlink()  # real recordings: no one-placement variant shares their val and test views
+  assert reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early-1view"], data_root=str(sim)) == []
 
 
 def test_compare_and_spread():

@@ -410,7 +410,9 @@ def test_one_train_placement_records_every_train_view_at_the_first_ones_and_keep
   assert [v.name for v in one] == [v.name for v in base]
   for a, b in zip(base, one):
     if b.split == "train":  # the first train view's nodes; its own motion, lighting, car and times
-      assert b.nodes == base[0].nodes and dataclasses.replace(b, nodes=a.nodes) == a
+      assert all(np.array_equal(p.position, q.position) and np.array_equal(p.rotation, q.rotation)
+                 for p, q in zip(b.nodes, base[0].nodes))
+      assert dataclasses.replace(b, nodes=a.nodes) == a
     else:
       assert b == a
   out, _ = tiny_dataset

@@ -16,8 +16,6 @@ import numpy as np
 from absl import app, flags
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("data_root", None, "Dataset root (default: the size's config data.root).")
-flags.DEFINE_enum("size", "cpu", ["tiny", "cpu", "paper"], "Config size.")
 
 # (name, data.train_views, data.train_fraction, data.select_fraction, data.holdout_block_s)
 SPLITS = (("all views, the last 20% of each", (), 0.8, 0.0, 0.0),
@@ -56,4 +54,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  # Defined here, not at import: other lab modules define flags of the same names, and a test imports this one.
+  flags.DEFINE_string("data_root", None, "Dataset root (default: the size's config data.root).")
+  flags.DEFINE_enum("size", "cpu", ["tiny", "cpu", "paper"], "Config size.")
   app.run(main)

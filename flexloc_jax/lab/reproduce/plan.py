@@ -3,6 +3,7 @@ which turns them into the runs of one invocation."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 from typing import Optional, Sequence
@@ -176,6 +177,8 @@ class Run:
   data_root: Optional[str] = None
   studies: tuple = ()            # StudyEval passes beyond row.splits (--studies, main rows)
   placement: str = DEFAULT_PLACEMENT  # the simulated dataset's node placement (data.sim_placement)
+  one_placement_sim: dict = dataclasses.field(default_factory=dict)  # a given data root's simulator preset and
+                                 # seed, for its one-placement variant (`one_placement_settings`)
 
   @property
   def name(self) -> str:
@@ -190,9 +193,10 @@ class Run:
       out["data.sim_placement"] = self.placement
     if self.row.same_view_blocks:
       out["data.holdout_block_s"] = SAME_VIEW_BLOCK_S[self.size]
-    if self.row.one_placement:
-      out["data.root"] = f"{self.data_root or dataset_root(self.size, self.placement, default=True)}-oneplacement"
+    if self.row.one_placement:  # relative to the repository, as the config's data.root, when none is given
+      out["data.root"] = f"{self.data_root or f'data/synthetic-{self.size}'}-oneplacement"
       out["data.sim_one_train_placement"] = True
+      out.update(self.one_placement_sim)
     # Every run of the reproduction shares one pretraining cache (files keyed by what they depend on, so the
     # variants of one seed pretrain each backbone once; train.pretrain_backbones).
     out["pretrain.cache_dir"] = os.path.join(os.path.dirname(os.path.dirname(self.workdir)), "pretrain-cache")
@@ -257,10 +261,13 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
   if steps < 1 or pretrain_steps < 1:
     raise ValueError(f"--steps={steps} / --pretrain_steps={pretrain_steps}: expected >= 1")
   train_views = _train_views(size)
+  one_sim = one_placement_settings(data_root)
   runs = []
   for row in PLAN + STUDY_ROWS:
     if (variants and row.name not in variants) or (quick and (row.steps_factor != 1 or not row.quick)):
       continue
+    if row.one_placement and one_sim is None:
+      continue  # real recordings: no one-placement variant (the report's claim reads 'missing')
     wanted = (steps_study and row.study == "steps") or (studies and row.study in STUDIES)
     if row.opt_in and not wanted and row.name not in variants:
       continue
@@ -272,7 +279,7 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
       extra = study_evals(row.name, seed, quick) if studies and row.study == "main" else ()
       runs.append(Run(row, seed, os.path.join(out, "runs", f"{row.name}-seed{seed}"), size,
                       max(1, round(steps * row.steps_factor * row.steps_scale)), pretrain_steps, data_root, extra,
-                      placement))
+                      placement, one_sim if row.one_placement else {}))
   # Seed-major: every experiment's first seed runs before any second seed, so an interrupted reproduction
   # already has one seed of everything (its report says which runs are missing). Within a seed the longest
   # runs start first, so that at --jobs=N the last runs to finish are short ones.
@@ -280,17 +287,31 @@ def make_plan(out: str, size: str, seeds: int, quick: bool, steps: Optional[int]
 
 
 
-def dataset_root(size: str, placement: str, data_root: Optional[str] = None, default: bool = False) -> Optional[str]:
+def dataset_root(size: str, placement: str, data_root: Optional[str] = None) -> Optional[str]:
   """The runs' dataset root: `data_root` (absolute), else for a placement other than the default its own
-  data/synthetic-<size>-<placement> (a root holds one placement), else None (the config's data.root), or with
-  `default` the config's data.root itself (data/synthetic-<size>)."""
+  data/synthetic-<size>-<placement> (a root holds one placement), else None (the config's data.root)."""
   from flexloc_jax.sim.simulate import PLACEMENTS
   if placement not in PLACEMENTS:
     raise ValueError(f"--placement={placement}: expected one of {', '.join(PLACEMENTS)}")
-  if not data_root and (placement != DEFAULT_PLACEMENT or default):
-    data_root = os.path.join(ROOT, "data", f"synthetic-{size}" + ("" if placement == DEFAULT_PLACEMENT else
-                                                                 f"-{placement}"))
+  if not data_root and placement != DEFAULT_PLACEMENT:
+    data_root = os.path.join(ROOT, "data", f"synthetic-{size}-{placement}")
   return os.path.abspath(data_root) if data_root else None
+
+
+def one_placement_settings(data_root: Optional[str]) -> Optional[dict]:
+  """The simulator settings that make `data_root`'s one-placement variant share its val and test views:
+  {} for the config's default dataset (None) and for a root not yet simulated (the runner simulates it with
+  the defaults), {data.sim_preset, data.sim_seed} from a simulated root's views.json, None for a root without
+  one (real recordings: no simulated variant can share their views)."""
+  path = os.path.join(data_root or "", "views.json")
+  if not data_root or not os.path.exists(data_root):
+    return {}
+  try:
+    with open(path) as fh:
+      doc = json.load(fh)
+    return {"data.sim_preset": str(doc["preset"]), "data.sim_seed": int(doc["seed"])}
+  except (OSError, ValueError, KeyError, TypeError):
+    return None
 
 
 def _train_views(size: str) -> int:
