@@ -265,6 +265,16 @@ def test_coverage_convergence_claims_and_ablation_verdicts_are_computed():
   assert "it helps" in verdict
 
 
+def test_the_learning_table_marks_a_run_selected_on_its_own_views():
+  from flexloc_jax.lab.reproduce import report
+  run = lambda name, data: {"name": name, "val_curve": [(10, 50.0, 0.8)], "config": {"data": data},
+                            "splits": {"test": {"r2": 0.5, "average": 40.0}}}
+  rows = {"early": {"runs": [run("early-seed0", {})]},
+          "early-1view": {"runs": [run("early-1view-seed0", {"select_fraction": 0.1})]}}
+  text = "\n".join(report._learning_section(rows))
+  assert "| early-seed0 | 1 | 0.80 | yes |" in text and "| early-1view-seed0 † | 1 | 0.80 | yes |" in text
+
+
 def test_training_length_pairs_each_main_row_with_its_longer_row_over_the_seeds_both_finished():
   from flexloc_jax.lab.reproduce import report
 

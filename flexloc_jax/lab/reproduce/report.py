@@ -734,7 +734,8 @@ def _learning_section(rows: dict) -> list:
   add(f"A run has learned when its selected checkpoint's R² on the validation views exceeds {LEARNED_MIN_VAL_R2}: "
       "its predictions then follow the truth, which a model that predicts about the same point everywhere "
       "cannot do, however small its error. The validation curve has flattened when the last 30% of the steps "
-      "improved the best validation error by less than 3%.")
+      "improved the best validation error by less than 3%. A run marked † selected its checkpoint on frames "
+      "of its own trained views (data.select_fraction), not on the validation views; its val R² is theirs.")
   add("")
   add("| run | validations | val R² (selected) | learned | last 30% improved val by | test R² | test view average (cm) |")
   add("|---|---|---|---|---|---|---|")
@@ -747,7 +748,8 @@ def _learning_section(rows: dict) -> list:
       plateau = val_plateau(curve)
       test_r2 = r["splits"]["test"].get("r2")
       improved = "" if plateau is None else f"{plateau['improvement_pct']:.1f}%"
-      add(f"| {r['name']} | {len(curve)} | {'' if r2 is None else f'{r2:.2f}'} | {learned} | {improved} | "
+      own = " †" if (r.get("config", {}).get("data") or {}).get("select_fraction") else ""
+      add(f"| {r['name']}{own} | {len(curve)} | {'' if r2 is None else f'{r2:.2f}'} | {learned} | {improved} | "
           f"{'' if test_r2 is None else f'{test_r2:.2f}'} | {r['splits']['test']['average']:.2f} |")
   add("")
   return lines
