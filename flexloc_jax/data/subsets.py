@@ -109,21 +109,19 @@ def train_view_parts(config, train_split) -> tuple[np.ndarray, np.ndarray, np.nd
   for v in sorted(set(chosen)):
     rows = np.nonzero(view == v)[0]
     rows = rows[np.argsort(timestamp[rows], kind="stable")]
+    # The units cut at the fractions: the frames in time order, or blocks of `holdout_block_s` seconds from the
+    # view's first frame in an order drawn once per view (the same for every config.seed, so that seeds differ
+    # in training only).
+    unit = np.arange(len(rows))
+    order = unit
     if block_ms and len(rows):
-      # Blocks of `holdout_block_s` seconds from the view's first frame, in an order drawn once per view (the
-      # same for every config.seed, so that seeds differ in training only), cut at the fractions of blocks.
-      block = (timestamp[rows] - timestamp[rows[0]]) // block_ms
-      ids = np.unique(block)
-      ids = ids[np.random.default_rng([HOLDOUT_BLOCK_SEED, v]).permutation(len(ids))]
-      cut = int(round(d.train_fraction * len(ids)))
-      end = min(len(ids), cut + int(round(select * len(ids))))
-      parts = [rows[np.isin(block, ids[a:b])] for a, b in ((0, cut), (cut, end), (end, len(ids)))]
-    else:
-      cut = len(rows) if d.train_fraction >= 1 else int(round(d.train_fraction * len(rows)))
-      end = min(len(rows), cut + int(round(select * len(rows))))
-      parts = [rows[:cut], rows[cut:end], rows[end:]]
-    for out, part in zip((trained, selected, held_out), parts):
-      out.append(part)
+      unit = (timestamp[rows] - timestamp[rows[0]]) // block_ms
+      order = np.unique(unit)
+      order = order[np.random.default_rng([HOLDOUT_BLOCK_SEED, v]).permutation(len(order))]
+    cut = int(round(d.train_fraction * len(order)))
+    end = min(len(order), cut + int(round(select * len(order))))
+    for out, (a, b) in zip((trained, selected, held_out), ((0, cut), (cut, end), (end, len(order)))):
+      out.append(rows[np.isin(unit, order[a:b])])
   cat = lambda parts: np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
   if select and not sum(len(p) for p in selected):
     raise ValueError(f"config.data.select_fraction={select}: selects no frame of the trained views")
