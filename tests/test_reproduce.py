@@ -123,7 +123,8 @@ def test_holdout_blocks_cut_a_view_into_whole_blocks_in_a_fixed_random_order():
 def test_plan_quick_full_overrides_and_commands(tmp_path):
   default = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False)
   assert {"early", "condconv", "cln", "both", "late", "pose_token", "cross_attention", "condconv-nodropout",
-          "condconv-nopretrain", "cln-nopretrain", "early-1view", "early-sameview"} == {r.row.name for r in default}
+          "condconv-nopretrain", "cln-nopretrain", "early-1view", "late-1view", "early-sameview"} == {
+              r.row.name for r in default}
   full = reproduce.make_plan(str(tmp_path), "cpu", reproduce.FULL_SEEDS, quick=False, steps_study=True)
   assert {r.row.name for r in full} - {r.row.name for r in default} == {"early-3x", "cln-3x"}
   named = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=False, variants=["cln-3x"])
@@ -131,7 +132,7 @@ def test_plan_quick_full_overrides_and_commands(tmp_path):
   per_row = {r.name: (3 if r.seeds == "all" else 1) for r in reproduce.PLAN}  # the opt-in rows included
   assert len(full) == sum(per_row.values()) and per_row["condconv"] == 3 and per_row["early-1view"] == 1
   plan_steps, plan_pre = reproduce.STEPS["cpu"]["full"]
-  slow = {"late", "both", "condconv", "condconv-nodropout", "condconv-nopretrain"}  # more of the budget
+  slow = {"late", "both", "condconv", "condconv-nodropout", "condconv-nopretrain", "late-1view"}  # more budget
   assert all(r.steps == round(plan_steps * r.row.steps_factor *
                               (reproduce.SLOW_STEPS_SCALE if r.row.name in slow else 1)) for r in full)
   assert {r.row.name for r in full if r.row.steps_scale != 1} == slow and reproduce.SLOW_STEPS_SCALE > 1
@@ -273,6 +274,36 @@ def test_the_learning_table_marks_a_run_selected_on_its_own_views():
           "early-1view": {"runs": [run("early-1view-seed0", {"select_fraction": 0.1})]}}
   text = "\n".join(report._learning_section(rows))
   assert "| early-seed0 | 1 | 0.80 | yes |" in text and "| early-1view-seed0 † | 1 | 0.80 | yes |" in text
+
+
+def test_the_motivation_table_has_each_one_view_model_beside_the_same_model_on_every_view():
+  from flexloc_jax.lab.reproduce import report
+
+  def split(views, headline):
+    return {"views": views, "average": float(np.mean(list(views.values()))), "p90": 1.0, "subsets": {},
+            "headline": headline}
+
+  def one_view(same_cm, new_cms, headline):
+    return {"runs": [{"config": {"data": {"train_views": [0], "train_fraction": 0.7, "select_fraction": 0.1,
+                                          "holdout_block_s": 2.0, "sim_one_train_placement": True}},
+                      "splits": {"heldout": split({"train00": same_cm}, headline),
+                                 "test": split(dict(zip(("test00", "test01"), new_cms)), headline)}}]}
+
+  rows = {"early-1view": one_view(10.0, (100.0, 140.0), "frame"), "late-1view": one_view(20.0, (50.0, 70.0), "kalman")}
+  aggs = {name: report._agg(e) for name, e in rows.items()}
+  aggs["late"] = report._agg({"runs": [{"splits": {"test": split({"test00": 24.0, "test01": 26.0}, "kalman")}}]})
+  got = report._motivation(rows, aggs)
+  assert got["ratio"] == pytest.approx(12.0) and got["late"]["ratio"] == pytest.approx(3.0)  # 120 / 10, 60 / 20
+  assert got["late"]["same_view"]["mean"] == 20.0 and got["late"]["new_views"]["mean"] == 60.0
+  table = got["table"].splitlines()
+  assert "| early fusion, one view | 10.00 | 100.00 | 140.00 | **120.00** |" in table
+  assert "| late fusion, one view | 20.00 | 50.00 | 70.00 | **60.00** |" in table
+  assert "| late fusion, all train views | — | 24.00 | 26.00 | **25.00** |" in table
+  assert "early fusion, all train views" not in got["table"]  # no early run on every view: no row
+  assert "Late fusion trained the same way: 20.00 cm" in got["text"] and "(3.0x)" in got["text"]
+  del rows["late-1view"]  # without the late row the early row's figures stand alone
+  assert "late" not in report._motivation(rows, aggs) and "late fusion, one view" not in \
+      report._motivation(rows, aggs)["table"]
 
 
 def test_training_length_pairs_each_main_row_with_its_longer_row_over_the_seeds_both_finished():
@@ -472,6 +503,10 @@ def test_reproduce_whole_plan_at_tiny_size_with_resume(tmp_path):
   assert list(ev["availability"]) == ["train00"]  # held-out frames of the trained view only
   assert doc["motivation"]["same_view"]["mean"] == pytest.approx(ev["runs"][0]["estimators"]["frame"]["view_average_cm"])
   assert "early fusion, one view" in text and "without modality dropout" in text and "from scratch" in text
+  late = json.load(open(os.path.join(out, "runs", "late-1view-seed0", "eval-heldout", "report.json")))
+  assert list(late["availability"]) == ["train00"] and "late fusion, one view" in text
+  assert doc["motivation"]["late"]["same_view"]["mean"] == pytest.approx(
+      late["runs"][0]["estimators"][late["headline"]]["view_average_cm"])
   assert set(doc["pretraining"]) == {"condconv", "cln"}
   assert set(doc["training_length"]["rows"]) == {"early", "cln"} and "## Training length" in text
   # A later invocation without --steps-study still reports the opt-in runs that are finished.

@@ -47,6 +47,8 @@ SLOW_STEPS_SCALE = 1.5
 # it was trained on. The end of a view, held out whole, showed a stretch of track its earlier frames rarely
 # covered (docs/FINDINGS.md).
 SAME_VIEW_BLOCK_S = {"tiny": 0.2, "cpu": 2.0, "paper": 2.0}  # per size (tiny views are 1.6 s long)
+# The motivation rows' split of train view 0's frames: 70% trained on, 10% select the checkpoint, 20% held out.
+ONE_VIEW_OVERRIDES = (("data.train_views", (0,)), ("data.train_fraction", 0.7), ("data.select_fraction", 0.1))
 
 PLAN = (
     # Table I, the CDF and the overhead table: every variant with the paper's training recipe.
@@ -64,15 +66,16 @@ PLAN = (
     PlanRow("condconv-nopretrain", "condconv", "pretrain", (("pretrain.enabled", False),), seeds="one",
             steps_scale=SLOW_STEPS_SCALE),
     PlanRow("cln-nopretrain", "cln", "pretrain", (("pretrain.enabled", False),), seeds="one"),
-    # Motivation: early fusion trained on one viewpoint (pretraining too), recorded as often as the train split
-    # has views (one_placement: GDTM's repeated trials of a view), so that it has as many frames as the models
-    # trained on every placement; one recording of 25 s is memorised, not learned (docs/FINDINGS.md). Its
-    # frames are cut into blocks of SAME_VIEW_BLOCK_S: 70% of them are trained on, 10% select the checkpoint
-    # (never the unseen val views: this model is to be judged on new views, so it must not be chosen on them),
-    # 20% are held out. It is tested on the held-out frames and on the unseen test views (the plan's own).
-    PlanRow("early-1view", "early", "motivation", (("data.train_views", (0,)), ("data.train_fraction", 0.7),
-                                                   ("data.select_fraction", 0.1)),
-            seeds="one", splits=("test", "heldout"), one_placement=True, same_view_blocks=True),
+    # Motivation: early and late fusion (as in the paper's study) trained on one viewpoint (pretraining too),
+    # recorded as often as the train split has views (one_placement: GDTM's repeated trials of a view), so that
+    # each has as many frames as the models trained on every placement; one recording of 25 s is memorised, not
+    # learned (docs/FINDINGS.md). The frames are cut into blocks of SAME_VIEW_BLOCK_S: 70% of them are trained
+    # on, 10% select the checkpoint (and weight late fusion's observers; never the unseen val views: these models
+    # are judged on new views, so they must not be chosen on them), 20% are held out. Each is tested on the
+    # held-out frames and on the unseen test views (the plan's own).
+    *(PlanRow(f"{m}-1view", m, "motivation", ONE_VIEW_OVERRIDES, seeds="one", splits=("test", "heldout"),
+              one_placement=True, same_view_blocks=True, steps_scale=scale)
+      for m, scale in (("early", 1.0), ("late", SLOW_STEPS_SCALE))),
     # Calibration of the benchmark: early fusion on 80% of the SAME_VIEW_BLOCK_S blocks of every train view,
     # tested on the other 20% (the same views) and on the unseen test views. On GDTM the unseen views cost early
     # fusion about 2x its same-view error; the placement family is calibrated to that ratio (docs/FINDINGS.md).

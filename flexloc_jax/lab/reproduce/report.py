@@ -764,8 +764,8 @@ def _findings_section() -> list:
 
 
 def _motivation_section(motivation: Optional[dict]) -> list:
-  """The one-view early-fusion model on its own view and on the unseen ones."""
-  return ["## Motivation study: early fusion trained on one view", "",
+  """The one-view early- and late-fusion models on their own view and on the unseen ones."""
+  return ["## Motivation study: fusion trained on one view", "",
           motivation["table"] if motivation else "Not run.", "",
           f"Paper: {PAPER['motivation']}.", ""]
 
@@ -791,32 +791,49 @@ def _runs_section(rows: dict, out: str) -> list:
   return lines
 
 
-def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
-  """The one-view early-fusion model on held-out frames of its view and on the unseen test views."""
-  e = rows.get("early-1view")
+def _one_view(rows: dict, aggs: dict, name: str) -> Optional[dict]:
+  """A motivation row's run on held-out frames of its view and on the unseen test views; None if not run."""
+  e = rows.get(name)
   if not e or not e["runs"]:
     return None
-  same = _agg(e, "heldout")
-  new = aggs["early-1view"]
-  all_views = aggs.get("early")
-  cfg = e["runs"][0]["config"].get("data", {})
+  same, new = _agg(e, "heldout"), aggs[name]
+  ratio = new["average"]["mean"] / same["average"]["mean"] if same["average"]["mean"] else None
+  return {"row": e, "same": same, "new": new, "ratio": ratio, "comparison": compare(same, new)}
+
+
+def _degrade_verdict(c: dict) -> str:
+  if c["beyond_spread"] is None:
+    return ("degrades on the new views" if c["gap_cm"] > 0 else "does not degrade") + \
+        " (one seed: the seed spread is unknown)"
+  if c["beyond_spread"] and c["gap_cm"] > 0:
+    return "degrades on the new views by more than the seed spread"
+  return "does not degrade on the new views by more than the seed spread"
+
+
+def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
+  """The one-view early- and late-fusion models on held-out frames of their view and on the unseen test views,
+  beside the same models trained on every train view. Keyed on the early-fusion row (the claim's ratio); the
+  late-fusion row, where run, is added to the text and the table."""
+  early, late = (_one_view(rows, aggs, n) for n in ("early-1view", "late-1view"))
+  if early is None:
+    return None
+  same, new = early["same"], early["new"]
+  cfg = early["row"]["runs"][0]["config"].get("data", {})
   one = ("; every train recording at its placement, data.sim_one_train_placement"  # simulate.sample_views
          if cfg.get("sim_one_train_placement") else "")
   trained = ", ".join(same["views"]) + f" (data.train_views={tuple(cfg.get('train_views') or ())}{one})"
-  c = compare(same, new)  # "same" better than "new" by c's improvement
-  ratio = new["average"]["mean"] / same["average"]["mean"] if same["average"]["mean"] else None
-  if c["beyond_spread"] is None:
-    verdict = "degrades on the new views" if c["gap_cm"] > 0 else "does not degrade"
-    verdict += " (one seed: the seed spread is unknown)"
-  elif c["beyond_spread"] and c["gap_cm"] > 0:
-    verdict = "degrades on the new views by more than the seed spread"
-  else:
-    verdict = "does not degrade on the new views by more than the seed spread"
-  text = (f"**Motivation study:** early fusion trained on train view(s) {trained} only: {same['average']['mean']:.2f} cm on "
-          f"held-out frames of that view, {new['average']['mean']:.2f} cm on the unseen test views "
-          f"({ratio:.1f}x); it {verdict}" +
-          (f"; early fusion trained on all train views: {all_views['average']['mean']:.2f} cm on the unseen views"
-           if all_views else "") + ". Paper: > 100 cm on a new placement vs 12.91 cm same-view.")
+  text = (f"**Motivation study:** early fusion trained on train view(s) {trained} only: {same['average']['mean']:.2f} "
+          f"cm on held-out frames of that view, {new['average']['mean']:.2f} cm on the unseen test views "
+          f"({early['ratio']:.1f}x); it {_degrade_verdict(early['comparison'])}" +
+          (f"; early fusion trained on all train views: {aggs['early']['average']['mean']:.2f} cm on the unseen views"
+           if aggs.get("early") else ""))
+  if late is not None:
+    text += (f". Late fusion trained the same way: {late['same']['average']['mean']:.2f} cm on held-out frames of "
+             f"its view, {late['new']['average']['mean']:.2f} cm on the unseen views ({late['ratio']:.1f}x); it "
+             f"{_degrade_verdict(late['comparison'])}" +
+             (f"; late fusion trained on all train views: {aggs['late']['average']['mean']:.2f} cm"
+              if aggs.get("late") else ""))
+  text += ". Paper: > 100 cm on a new placement for both, against 12.91 cm (early) and 20.98 cm (late) same-view."
   tviews = list(new["views"])
   train_pct, select_pct = (100 * float(cfg.get(k, d)) for k, d in (("train_fraction", 1), ("select_fraction", 0)))
   block_s = float(cfg.get("holdout_block_s", 0))
@@ -828,16 +845,24 @@ def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
     parts = (f"the first {train_pct:.0f}% of its frames (pretraining too); ",
              f"its checkpoint selected on the next {select_pct:.0f}%", f"the last {held_pct:.0f}%")
   table = [f"Trained on train view(s) {trained}: {parts[0]}"
-           + (f"{parts[1]} (never on the unseen validation views); held out: {parts[2]}. " if select_pct else
+           + (f"{parts[1]} (never on the unseen validation views; late fusion's observers are weighted on the "
+              f"same frames); held out: {parts[2]}. " if select_pct else
               "its checkpoint selected on the validation views. ") +
-           f"Mean error (cm), mean ± std over {new['seeds']} seed(s).", "",
-           "| model | held-out frames of the trained view | " + " | ".join(tviews) + " | unseen test views average |",
-           "|---|---|" + "---|" * (len(tviews) + 1),
-           f"| early fusion, one view | {_fmt(same['average'])} | " + " | ".join(_fmt(new["views"][v]) for v in tviews) +
-           f" | **{_fmt(new['average'])}** |"]
-  if all_views:
-    table.append("| early fusion, all train views | — | " + " | ".join(_fmt(all_views["views"].get(v)) for v in tviews) +
-                 f" | **{_fmt(all_views['average'])}** |")
-  return {"text": text, "table": "\n".join(table), "same_view": same["average"], "new_views": new["average"],
-          "ratio": ratio, "comparison": c}
-
+           f"Mean error (cm), mean ± std over {new['seeds']} seed(s); late fusion by its Kalman-filtered estimate.",
+           "", "| model | held-out frames of the trained view | " + " | ".join(tviews) + " | unseen test views average |",
+           "|---|---|" + "---|" * (len(tviews) + 1)]
+  for label, one_view, all_name in (("early fusion", early, "early"), ("late fusion", late, "late")):
+    if one_view is not None:
+      table.append(f"| {label}, one view | {_fmt(one_view['same']['average'])} | " +
+                   " | ".join(_fmt(one_view["new"]["views"].get(v)) for v in tviews) +
+                   f" | **{_fmt(one_view['new']['average'])}** |")
+    all_views = aggs.get(all_name)
+    if all_views:
+      table.append(f"| {label}, all train views | — | " + " | ".join(_fmt(all_views["views"].get(v)) for v in tviews) +
+                   f" | **{_fmt(all_views['average'])}** |")
+  out = {"text": text, "table": "\n".join(table), "same_view": same["average"], "new_views": new["average"],
+         "ratio": early["ratio"], "comparison": early["comparison"]}
+  if late is not None:
+    out["late"] = {"same_view": late["same"]["average"], "new_views": late["new"]["average"],
+                   "ratio": late["ratio"], "comparison": late["comparison"]}
+  return out

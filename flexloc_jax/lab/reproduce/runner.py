@@ -264,9 +264,14 @@ def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", dat
   if not todo:
     return {"runs": results, "data_wall_s": 0.0}
   log(f"reproduce: {len(todo)} of {len(runs)} runs to do, {jobs} at a time; data first")
-  data_wall = prepare_data(size, data_root, env, placement)
-  for root in sorted({r.overrides()["data.root"] for r in todo if r.row.one_placement}):
-    data_wall += prepare_data(size, root, env, placement, one_train_placement=True)
+  t_data = time.time()
+  datasets = [(data_root, False)] + [(root, True) for root in
+                                     sorted({r.overrides()["data.root"] for r in todo if r.row.one_placement})]
+  # Each dataset is simulated by its own single-threaded child, so `jobs` of them run side by side.
+  with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(jobs, len(datasets)))) as pool:
+    for f in [pool.submit(prepare_data, size, root, env, placement, one) for root, one in datasets]:
+      f.result()
+  data_wall = time.time() - t_data
   log(f"reproduce: data ready ({_fmt_s(data_wall)})")
   t0 = time.time()
   lock = threading.Lock()
