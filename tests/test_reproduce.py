@@ -4,6 +4,7 @@ import os
 import re
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -286,6 +287,7 @@ def test_the_motivation_table_has_each_one_view_model_beside_the_same_model_on_e
   def one_view(same_cm, new_cms, headline):
     return {"runs": [{"config": {"data": {"train_views": [0], "train_fraction": 0.7, "select_fraction": 0.1,
                                           "holdout_block_s": 2.0, "sim_one_train_placement": True}},
+                      "steps": 700 if headline == "frame" else 1050,
                       "splits": {"heldout": split({"train00": same_cm}, headline),
                                  "test": split(dict(zip(("test00", "test01"), new_cms)), headline)}}]}
 
@@ -300,10 +302,14 @@ def test_the_motivation_table_has_each_one_view_model_beside_the_same_model_on_e
   assert "| late fusion, one view | 20.00 | 50.00 | 70.00 | **60.00** |" in table
   assert "| late fusion, all train views | — | 24.00 | 26.00 | **25.00** |" in table
   assert "early fusion, all train views" not in got["table"]  # no early run on every view: no row
-  assert "Late fusion trained the same way: 20.00 cm" in got["text"] and "(3.0x)" in got["text"]
-  del rows["late-1view"]  # without the late row the early row's figures stand alone
-  assert "late" not in report._motivation(rows, aggs) and "late fusion, one view" not in \
-      report._motivation(rows, aggs)["table"]
+  assert "Late fusion (pose transform + Kalman), 1050 steps, trained on train view(s) train00" in got["text"]
+  assert "only: 20.00 cm on held-out frames of that view, 60.00 cm on the unseen test views (3.0x)" in got["text"]
+  assert "by its kalman estimate" in table[0] and "observers are weighted" in table[0]
+  early_only = report._motivation({"early-1view": rows["early-1view"]}, aggs)
+  assert "late" not in early_only and "late fusion" not in early_only["table"].lower()
+  late_only = report._motivation({"late-1view": rows["late-1view"]}, aggs)  # a failed early row hides nothing
+  assert "ratio" not in late_only and late_only["late"]["ratio"] == pytest.approx(3.0)
+  assert "| late fusion, one view | 20.00 |" in late_only["table"]
 
 
 def test_training_length_pairs_each_main_row_with_its_longer_row_over_the_seeds_both_finished():
@@ -548,6 +554,24 @@ def test_calibration_ratios_come_from_the_same_view_and_unseen_view_evaluations(
   assert "## The paper's claims on this benchmark" in text and claim["claim"] in text
   # Runs the claims need but this invocation did not train are reported as missing, not guessed.
   assert next(c for c in doc["claims"] if c["claim"].startswith("condconv at least"))["holds"] is None
+
+
+def test_the_plan_datasets_are_prepared_side_by_side_and_every_failure_is_named(tmp_path, monkeypatch):
+  from flexloc_jax.lab.reproduce import runner
+  runs = reproduce.make_plan(str(tmp_path), "cpu", 1, quick=True, variants=["early", "early-1view"])
+  calls, barrier = [], threading.Barrier(2, timeout=10)
+
+  def fake(size, root, env, placement, one_train_placement=False):
+    calls.append((root, one_train_placement))
+    barrier.wait()  # both children at once: a serial preparation would time out here
+    raise RuntimeError(f"data preparation of {root} failed: boom")
+
+  monkeypatch.setattr(runner, "prepare_data", fake)
+  with pytest.raises(RuntimeError) as err:
+    runner.run_all(runs, str(tmp_path), jobs=2, size="cpu")
+  assert sorted(calls, key=str) == sorted([(None, False), ("data/synthetic-cpu-oneplacement", True)], key=str)
+  assert "of None failed" in str(err.value) and "of data/synthetic-cpu-oneplacement failed" in str(err.value)
+  assert not os.path.exists(os.path.join(str(tmp_path), "runs"))  # nothing trained
 
 
 def test_a_signal_is_forwarded_to_the_children_and_no_new_child_starts(tmp_path):

@@ -691,11 +691,13 @@ def _decode(modality: str, raw, where: str, audio_len: int, radar_hw: tuple) -> 
     if a.dtype.kind != "f" or a.ndim != 2 or a.shape[1] != AUDIO_COLUMNS or not 1 <= a.shape[0] <= audio_len:
       raise GdtmFormatError(f"{where}: expected float (n<={audio_len}, {AUDIO_COLUMNS}) samples, got {a.dtype} {a.shape}")
     out = np.zeros((4, audio_len), np.float32)  # FL pads short chunks (its padding also turned them float64).
-    out[:, :a.shape[0]] = a[:, 1:5].T  # Raw microphones are columns 1..4.
+    with np.errstate(over="ignore"):  # beyond float32's range -> inf: a sensor dropout (iter_frames), silently
+      out[:, :a.shape[0]] = a[:, 1:5].T  # Raw microphones are columns 1..4.
   elif modality == "radar":
     if a.dtype.kind != "f" or a.shape != tuple(radar_hw):
       raise GdtmFormatError(f"{where}: expected float {tuple(radar_hw)} range-Doppler, got {a.dtype} {a.shape}")
-    out = a.astype(np.float32, copy=False)
+    with np.errstate(over="ignore"):  # as for audio: an overflow to inf is a sensor dropout downstream
+      out = a.astype(np.float32, copy=False)
   else:  # pragma: no cover - _validate_modalities guards this.
     raise ValueError(modality)
   out.flags.writeable = False

@@ -18,14 +18,17 @@ import sys
 import numpy as np
 from absl import app, flags
 
-FLAGS = flags.FLAGS
-flags.DEFINE_enum("backbone", "cnn", ["cnn", "vit", "resnet18"], "model.image_backbone to probe.")
-flags.DEFINE_enum("modality", "camera", ["camera", "depth"], "Image modality.")
-flags.DEFINE_integer("view", 0, "Training view (index within the train split).")
-flags.DEFINE_integer("steps", 200, "Training steps.")
-flags.DEFINE_enum("size", "cpu", ["tiny", "cpu"], "Config size.")
-flags.DEFINE_string("data_root", None, "Dataset root (default: the config's).")
-flags.DEFINE_float("learning_rate", 5e-4, "Adam learning rate.")
+FLAGS = flags.FLAGS  # defined only when run as a program: other lab modules define a `size` flag too
+
+
+def _define_flags() -> None:
+  flags.DEFINE_enum("backbone", "cnn", ["cnn", "vit", "resnet18"], "model.image_backbone to probe.")
+  flags.DEFINE_enum("modality", "camera", ["camera", "depth"], "Image modality.")
+  flags.DEFINE_integer("view", 0, "Training view (index within the train split).")
+  flags.DEFINE_integer("steps", 200, "Training steps.")
+  flags.DEFINE_enum("size", "cpu", ["tiny", "cpu"], "Config size.")
+  flags.DEFINE_string("data_root", None, "Dataset root (default: the config's).")
+  flags.DEFINE_float("learning_rate", 5e-4, "Adam learning rate.")
 
 
 def red_centroid_fit(camera: np.ndarray, target: np.ndarray) -> float:
@@ -94,4 +97,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main, argv=sys.argv[:1] + [a for a in sys.argv[1:]])

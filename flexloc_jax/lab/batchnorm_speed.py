@@ -7,8 +7,7 @@ import json
 
 from absl import app, flags
 
-_SIZE = flags.DEFINE_enum("size", "cpu", ["tiny", "cpu", "paper"], "Config size.")
-_STEPS = flags.DEFINE_integer("steps", 24, "Steps of each model, in turn.")
+FLAGS = flags.FLAGS  # defined only when run as a program: other lab modules define `size` and `steps` too
 
 
 def main(argv):
@@ -17,15 +16,17 @@ def main(argv):
   from flexloc_jax.runtime import sharding
   sharding.set_host_devices(-1, batch_sizes=(4, 32))
   from flexloc_jax.lab import bench
-  b = bench.BATCH[_SIZE.value]
-  v = {"pooled": bench._Variant("condconv", _SIZE.value, b, {"batchnorm_per_node": False}),
-       "per_node": bench._Variant("condconv", _SIZE.value, b, {"batchnorm_per_node": True})}
-  t = {k: np.asarray(x[2:]) for k, x in bench._step_in_turn(v, _STEPS.value).items()}
-  print(json.dumps({"size": _SIZE.value, "batch": b, "steps": _STEPS.value,
+  b = bench.BATCH[FLAGS.size]
+  v = {"pooled": bench._Variant("condconv", FLAGS.size, b, {"batchnorm_per_node": False}),
+       "per_node": bench._Variant("condconv", FLAGS.size, b, {"batchnorm_per_node": True})}
+  t = {k: np.asarray(x[2:]) for k, x in bench._step_in_turn(v, FLAGS.steps).items()}
+  print(json.dumps({"size": FLAGS.size, "batch": b, "steps": FLAGS.steps,
                     "mean_step_s": {k: float(x.mean()) for k, x in t.items()},
                     "per_node_over_pooled": float(t["per_node"].mean() / t["pooled"].mean()),
                     "per_step_ratio_median": float(np.median(t["per_node"] / t["pooled"]))}))
 
 
 if __name__ == "__main__":
+  flags.DEFINE_enum("size", "cpu", ["tiny", "cpu", "paper"], "Config size.")
+  flags.DEFINE_integer("steps", 24, "Steps of each model, in turn.")
   app.run(main)

@@ -25,19 +25,22 @@ import time
 
 from absl import app, flags
 
-FLAGS = flags.FLAGS
-flags.DEFINE_string("variant", "condconv", "Config variant (configs/<variant>.py).")
-flags.DEFINE_enum("size", "tiny", ["tiny", "cpu", "paper"], "Config size.")
-flags.DEFINE_enum("image_backbone", None, ["cnn", "resnet18", "vit"], "model.image_backbone (default: cnn at tiny "
-                  "size, the test suite's model; else the size's).")
-flags.DEFINE_integer("batch_size", None, "Batch size (default: the size's train.batch_size).")
-flags.DEFINE_bool("sharded", False, "The step as bin/train builds it: over one host device per core.")
-flags.DEFINE_multi_string("set", [], "Config override KEY=VALUE (e.g. model.fusion_depth=1); repeatable.")
-flags.DEFINE_integer("steps", 10, "Steps timed after the compile.")
-flags.DEFINE_string("cache_dir", None, "Persistent compilation cache directory (default: none, a cold compile).")
-flags.DEFINE_enum("part", "step", ["step", "optimizer"], "What is compiled: the whole train step, or only its "
-                  "optimizer update (Adam over every parameter and apply_updates, as the step calls them).")
-flags.DEFINE_string("dump_hlo", None, "Write the optimised HLO module's text to this file.")
+FLAGS = flags.FLAGS  # defined only when run as a program: other lab modules define `size` and `steps` too
+
+
+def _define_flags() -> None:
+  flags.DEFINE_string("variant", "condconv", "Config variant (configs/<variant>.py).")
+  flags.DEFINE_enum("size", "tiny", ["tiny", "cpu", "paper"], "Config size.")
+  flags.DEFINE_enum("image_backbone", None, ["cnn", "resnet18", "vit"], "model.image_backbone (default: cnn at tiny "
+                    "size, the test suite's model; else the size's).")
+  flags.DEFINE_integer("batch_size", None, "Batch size (default: the size's train.batch_size).")
+  flags.DEFINE_bool("sharded", False, "The step as bin/train builds it: over one host device per core.")
+  flags.DEFINE_multi_string("set", [], "Config override KEY=VALUE (e.g. model.fusion_depth=1); repeatable.")
+  flags.DEFINE_integer("steps", 10, "Steps timed after the compile.")
+  flags.DEFINE_string("cache_dir", None, "Persistent compilation cache directory (default: none, a cold compile).")
+  flags.DEFINE_enum("part", "step", ["step", "optimizer"], "What is compiled: the whole train step, or only its "
+                    "optimizer update (Adam over every parameter and apply_updates, as the step calls them).")
+  flags.DEFINE_string("dump_hlo", None, "Write the optimised HLO module's text to this file.")
 
 
 def _override(cfg, item: str) -> None:
@@ -140,4 +143,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)

@@ -15,8 +15,7 @@ import time
 
 from absl import app, flags
 
-_SIZE = flags.DEFINE_enum("size", "paper", ["tiny", "cpu", "paper"], "Config size.")
-_REPS = flags.DEFINE_integer("reps", 3, "Timed calls of each optimizer per subset (median), after one warm-up.")
+FLAGS = flags.FLAGS  # defined only when run as a program: other lab modules define a `size` flag too
 
 
 def former_optimizer(config, params, spec):
@@ -52,7 +51,7 @@ def main(argv):
   from flexloc_jax import models
   from flexloc_jax.train import state as state_lib
 
-  cfg = config_lib.get_config("condconv", _SIZE.value)
+  cfg = config_lib.get_config("condconv", FLAGS.size)
   cfg.train.batch_size = cfg.train.eval_batch_size = 4
   model = models.build_model(cfg)
   spec = model.spec
@@ -86,7 +85,7 @@ def main(argv):
   for subset in subsets:
     kept = jax.device_put(jnp.asarray([i in subset for i in range(m)]), repl)
     ts = {name: [] for name in fns}
-    for rep in range(_REPS.value + 1):
+    for rep in range(FLAGS.reps + 1):
       for name in fns:  # in turn, so that a load change hits both
         t0 = time.perf_counter()
         states[name] = steps[name](*states[name], grads, kept, ok)
@@ -99,8 +98,8 @@ def main(argv):
   expected = {name: float(np.mean(list(t.values()))) for name, t in times.items()}
   every = "+".join(spec.modalities)
   print(json.dumps({
-      "size": _SIZE.value, "params": int(sum(x.size for x in jax.tree.leaves(params))),
-      "devices": jax.device_count(), "reps": _REPS.value,
+      "size": FLAGS.size, "params": int(sum(x.size for x in jax.tree.leaves(params))),
+      "devices": jax.device_count(), "reps": FLAGS.reps,
       "expected_ms": {k: 1e3 * v for k, v in expected.items()},
       "former_over_ours_expected": expected["former"] / expected["ours"],
       "all_modalities_ms": {k: 1e3 * times[k][every] for k in fns},
@@ -109,4 +108,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  flags.DEFINE_enum("size", "paper", ["tiny", "cpu", "paper"], "Config size.")
+  flags.DEFINE_integer("reps", 3, "Timed calls of each optimizer per subset (median), after one warm-up.")
   app.run(main)

@@ -812,29 +812,31 @@ def _degrade_verdict(c: dict) -> str:
 
 def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
   """The one-view early- and late-fusion models on held-out frames of their view and on the unseen test views,
-  beside the same models trained on every train view. Keyed on the early-fusion row (the claim's ratio); the
-  late-fusion row, where run, is added to the text and the table."""
-  early, late = (_one_view(rows, aggs, n) for n in ("early-1view", "late-1view"))
-  if early is None:
+  beside the same models trained on every train view; None when neither row has a run. The top-level figures
+  (same_view, new_views, ratio, comparison: the claim's) are early fusion's; late fusion's are under "late"."""
+  found = {name: _one_view(rows, aggs, f"{name}-1view") for name in ("early", "late")}
+  found = {name: v for name, v in found.items() if v is not None}
+  if not found:
     return None
-  same, new = early["same"], early["new"]
-  cfg = early["row"]["runs"][0]["config"].get("data", {})
+  base = next(iter(found.values()))
+  cfg = base["row"]["runs"][0]["config"].get("data", {})
   one = ("; every train recording at its placement, data.sim_one_train_placement"  # simulate.sample_views
          if cfg.get("sim_one_train_placement") else "")
-  trained = ", ".join(same["views"]) + f" (data.train_views={tuple(cfg.get('train_views') or ())}{one})"
-  text = (f"**Motivation study:** early fusion trained on train view(s) {trained} only: {same['average']['mean']:.2f} "
-          f"cm on held-out frames of that view, {new['average']['mean']:.2f} cm on the unseen test views "
-          f"({early['ratio']:.1f}x); it {_degrade_verdict(early['comparison'])}" +
-          (f"; early fusion trained on all train views: {aggs['early']['average']['mean']:.2f} cm on the unseen views"
-           if aggs.get("early") else ""))
-  if late is not None:
-    text += (f". Late fusion trained the same way: {late['same']['average']['mean']:.2f} cm on held-out frames of "
-             f"its view, {late['new']['average']['mean']:.2f} cm on the unseen views ({late['ratio']:.1f}x); it "
-             f"{_degrade_verdict(late['comparison'])}" +
-             (f"; late fusion trained on all train views: {aggs['late']['average']['mean']:.2f} cm"
-              if aggs.get("late") else ""))
-  text += ". Paper: > 100 cm on a new placement for both, against 12.91 cm (early) and 20.98 cm (late) same-view."
-  tviews = list(new["views"])
+  trained = ", ".join(base["same"]["views"]) + f" (data.train_views={tuple(cfg.get('train_views') or ())}{one})"
+  sentences = []
+  for name, v in found.items():
+    steps = sorted({r["steps"] for r in v["row"]["runs"] if r.get("steps")})
+    label = LABELS.get(name, name) + (f", {'/'.join(map(str, steps))} steps" if steps else "")
+    all_views = aggs.get(name)
+    sentences.append(
+        f"{label}, trained on train view(s) {trained} only: {v['same']['average']['mean']:.2f} cm on held-out "
+        f"frames of that view, {v['new']['average']['mean']:.2f} cm on the unseen test views ({v['ratio']:.1f}x); "
+        f"it {_degrade_verdict(v['comparison'])}" +
+        (f"; trained on all train views: {all_views['average']['mean']:.2f} cm on the unseen views"
+         if all_views else ""))
+  text = ("**Motivation study:** " + ". ".join(sentences) + ". Paper: > 100 cm on a new placement for early and "
+          "late fusion, against 12.91 cm (early) and 20.98 cm (late) same-view.")
+  tviews = list(base["new"]["views"])
   train_pct, select_pct = (100 * float(cfg.get(k, d)) for k, d in (("train_fraction", 1), ("select_fraction", 0)))
   block_s = float(cfg.get("holdout_block_s", 0))
   held_pct = 100 - train_pct - select_pct
@@ -844,25 +846,29 @@ def _motivation(rows: dict, aggs: dict) -> Optional[dict]:
   else:
     parts = (f"the first {train_pct:.0f}% of its frames (pretraining too); ",
              f"its checkpoint selected on the next {select_pct:.0f}%", f"the last {held_pct:.0f}%")
+  late = found.get("late")
+  headline = late["new"].get("headline") if late else None
   table = [f"Trained on train view(s) {trained}: {parts[0]}"
-           + (f"{parts[1]} (never on the unseen validation views; late fusion's observers are weighted on the "
-              f"same frames); held out: {parts[2]}. " if select_pct else
-              "its checkpoint selected on the validation views. ") +
-           f"Mean error (cm), mean ± std over {new['seeds']} seed(s); late fusion by its Kalman-filtered estimate.",
+           + (f"{parts[1]} (never on the unseen validation views"
+              + ("; late fusion's observers are weighted on the same frames" if late else "")
+              + f"); held out: {parts[2]}. " if select_pct else "its checkpoint selected on the validation views. ")
+           + f"Mean error (cm), mean ± std over {base['new']['seeds']} seed(s)"
+           + (f"; late fusion by its {headline} estimate." if headline else "."),
            "", "| model | held-out frames of the trained view | " + " | ".join(tviews) + " | unseen test views average |",
            "|---|---|" + "---|" * (len(tviews) + 1)]
-  for label, one_view, all_name in (("early fusion", early, "early"), ("late fusion", late, "late")):
-    if one_view is not None:
-      table.append(f"| {label}, one view | {_fmt(one_view['same']['average'])} | " +
-                   " | ".join(_fmt(one_view["new"]["views"].get(v)) for v in tviews) +
-                   f" | **{_fmt(one_view['new']['average'])}** |")
-    all_views = aggs.get(all_name)
+  for name, v in found.items():
+    table.append(f"| {name} fusion, one view | {_fmt(v['same']['average'])} | " +
+                 " | ".join(_fmt(v["new"]["views"].get(t)) for t in tviews) + f" | **{_fmt(v['new']['average'])}** |")
+    all_views = aggs.get(name)
     if all_views:
-      table.append(f"| {label}, all train views | — | " + " | ".join(_fmt(all_views["views"].get(v)) for v in tviews) +
-                   f" | **{_fmt(all_views['average'])}** |")
-  out = {"text": text, "table": "\n".join(table), "same_view": same["average"], "new_views": new["average"],
-         "ratio": early["ratio"], "comparison": early["comparison"]}
-  if late is not None:
-    out["late"] = {"same_view": late["same"]["average"], "new_views": late["new"]["average"],
-                   "ratio": late["ratio"], "comparison": late["comparison"]}
+      table.append(f"| {name} fusion, all train views | — | " +
+                   " | ".join(_fmt(all_views["views"].get(t)) for t in tviews) + f" | **{_fmt(all_views['average'])}** |")
+  out = {"text": text, "table": "\n".join(table)}
+  for name, v in found.items():
+    figures = {"same_view": v["same"]["average"], "new_views": v["new"]["average"], "ratio": v["ratio"],
+               "comparison": v["comparison"]}
+    if name == "early":
+      out.update(figures)
+    else:
+      out[name] = figures
   return out

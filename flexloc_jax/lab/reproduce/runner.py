@@ -240,7 +240,8 @@ def prepare_data(size: str, data_root: Optional[str], env: dict, placement: str 
                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   if proc.returncode != 0:
     tail = [line for line in proc.stdout.splitlines() if line.strip()][-1:] or ["no output"]
-    raise RuntimeError(f"data preparation failed: {tail[0]}")
+    what = (data_root or f"the {size} default") + (" (one train placement)" if one_train_placement else "")
+    raise RuntimeError(f"data preparation of {what} failed: {tail[0]}")
   return time.time() - t0
 
 
@@ -267,10 +268,13 @@ def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", dat
   t_data = time.time()
   datasets = [(data_root, False)] + [(root, True) for root in
                                      sorted({r.overrides()["data.root"] for r in todo if r.row.one_placement})]
-  # Each dataset is simulated by its own single-threaded child, so `jobs` of them run side by side.
+  # Each dataset is prepared by its own child (the simulator's worker pool, then the caches), up to `jobs` of
+  # them at a time: one child's serial parts (view sampling, cache building) overlap the other's simulation.
   with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(jobs, len(datasets)))) as pool:
-    for f in [pool.submit(prepare_data, size, root, env, placement, one) for root, one in datasets]:
-      f.result()
+    futures = [pool.submit(prepare_data, size, root, env, placement, one) for root, one in datasets]
+    errors = [str(f.exception()) for f in futures if f.exception() is not None]
+  if errors:
+    raise RuntimeError("; ".join(errors))
   data_wall = time.time() - t_data
   log(f"reproduce: data ready ({_fmt_s(data_wall)})")
   t0 = time.time()
