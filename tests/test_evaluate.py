@@ -359,6 +359,10 @@ def test_late_fusion_evaluates_with_its_kalman_filter(trained):
   assert cv2.imread(os.path.join(out, "trajectory.png")) is not None
   assert doc["headline"] == "kalman" and set(doc["aggregate"]) == {"frame", "kalman"}
   assert doc["variant"]["conditioning"] == "late"
+  # Each (node, modality) observer alone: every modality, one entry per node, and its table in report.md.
+  assert list(doc["observers"]) == list(cfg.data.modalities)
+  assert all(len(o["nodes"]) == cfg.data.num_nodes for o in doc["observers"].values())
+  assert "## Each observer alone" in open(os.path.join(out, "report.md")).read()
   # bin/train's final stage gives the same numbers.
   test = trainer.open_splits(cfg, data, ("test",))["test"]
   results = evaluate.test_checkpoint(model, cfg, workdir, test, variables, jit_eval_step(model), None)

@@ -36,3 +36,31 @@ def test_constant_prediction_is_the_train_mean_and_covariance_ignoring_missing_t
   np.testing.assert_allclose(cov[0], centred.T @ centred / (len(train) - 1) + np.eye(2), rtol=1e-12)
   with pytest.raises(ValueError, match="constant baseline"):
     metrics.constant_prediction(np.full((4, 2), np.nan), 2)
+
+
+def test_observer_errors_match_a_loop_over_frames_nodes_and_modalities():
+  rng = np.random.default_rng(0)
+  f, n, mods = 40, 3, ("camera", "depth", "radar", "audio")
+  k = n * len(mods)
+  obs = rng.normal(0, 50, (f, k, 2))
+  mask = rng.random((f, k)) < 0.6
+  mask[:, 1 * len(mods) + 2] = False  # node 1 never has radar
+  target = rng.normal(0, 50, (f, 2))
+  got = metrics.observer_errors(obs, mask, target, mods)
+  for j, m in enumerate(mods):
+    pooled = []
+    for node in range(n):
+      errs = [float(np.hypot(*(obs[t, node * len(mods) + j] - target[t]))) for t in range(f)
+              if mask[t, node * len(mods) + j]]  # K is node-major
+      pooled += errs
+      assert got[m]["frames"][node] == len(errs)
+      if errs:
+        assert got[m]["nodes"][node] == pytest.approx(np.mean(errs))
+      else:
+        assert got[m]["nodes"][node] is None
+    assert got[m]["mean_cm"] == pytest.approx(np.mean(pooled))
+  assert got["radar"]["nodes"][1] is None and got["radar"]["frames"][1] == 0
+  # One observer (the early-fusion family's per-frame Gaussian): nothing to split.
+  assert metrics.observer_errors(obs[:, :1], mask[:, :1], target, mods) is None
+  with pytest.raises(ValueError, match="not nodes x 4 modalities"):
+    metrics.observer_errors(obs[:, :5], mask[:, :5], target, mods)

@@ -70,7 +70,9 @@ def _evaluate_run(run: Run, split_data, subsets, batch_size: int, pose: str, smo
     no_input[name] = int((~outs[name]["has_input"]).sum())
     if name == "all":
       est_all = est
-  return frames, stats, no_input, est_all
+  observers = metrics.observer_errors(outs["all"]["obs_mean"], outs["all"]["obs_mask"], frames["target"],
+                                      tuple(run.config.data.modalities))
+  return frames, stats, no_input, est_all, observers
 
 
 def _run_label(run: Run, runs: Sequence[Run]) -> str:
@@ -182,13 +184,14 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
         f"{len(subsets)} modality subsets" + (", poses rolled" if pose == "rolled" else "") +
         (f", pose noise {pose_noise_cm:g} cm / {pose_noise_deg:g} deg (seed {pose_noise_seed})" if noisy else "") +
         (f", node {drop_node} dropped" if drop_node is not None else ""))
-    frames, stats, subset_no_input, est = _evaluate_run(run, split_data, subsets, bs, pose, smooth, std_acc,
-                                                        pose_error, drop_node)
+    frames, stats, subset_no_input, est, observers = _evaluate_run(run, split_data, subsets, bs, pose, smooth,
+                                                                   std_acc, pose_error, drop_node)
     for name, _ in subsets:
       subset_stats[name].append(stats[name])
     val = (run.meta.get("val") or {}).get("mean_dist_cm")
     run_docs.append({"run": run, "frames": frames, "est": est, "label": _run_label(run, runs), "seed": run.seed,
-                     "step": run.step, "checkpoint": run.checkpoint, "val": val, "stats": stats["all"]})
+                     "step": run.step, "checkpoint": run.checkpoint, "val": val, "stats": stats["all"],
+                     "observers": observers})
     log(f"evaluate: {run_docs[-1]['label']}: " + ", ".join(
         f"{e} {s['view_average_cm']:.2f} cm" for e, s in stats["all"].items()))
   doc = _document(runs, run_docs, subset_stats, subset_no_input, subsets, split, split_data, pose, smooth,
@@ -209,6 +212,13 @@ def evaluate(workdirs: Sequence[str], out_dir: Optional[str] = None, split: str 
       "exp([w]x) R with w ~ N(0, (deg)^2) per axis; one draw per (view, node); drawn: each view's mean over "
       "nodes of |offset| and of the error angle |w|")
   doc["definitions"]["drop_node"] = "that node's sensors masked (modality_mask False) for every frame"
+  if all(r["observers"] for r in run_docs):  # late fusion: what each (node, modality) head does alone
+    doc["observers"] = {m: {"nodes": [metrics.mean_std([r["observers"][m]["nodes"][n] for r in run_docs])
+                                      for n in range(num_nodes)],
+                            "mean_cm": metrics.mean_std([r["observers"][m]["mean_cm"] for r in run_docs])}
+                        for m in config.data.modalities}
+    doc["definitions"]["observers"] = ("each (node, modality) observer alone: the mean Euclidean error (cm) of its "
+                                       "global mean over the frames where it is available, all modalities given")
 
   # 5. Outputs.
   os.makedirs(out_dir, exist_ok=True)

@@ -18,7 +18,7 @@ Shape letters: F frames, N nodes, M modalities.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -107,6 +107,31 @@ def mean_std(values) -> dict:
   if len(v) == 0:
     return {"mean": None, "std": None, "runs": 0}
   return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else None, "runs": int(len(v))}
+
+
+def observer_errors(obs_mean, obs_mask, target, modalities: Sequence[str]) -> Optional[dict]:
+  """Each observer alone, for a model with several (late fusion's (node, modality) heads, K node-major):
+  {modality: {"nodes": [mean error (cm) of node n's head over the frames it is available, or None], "frames":
+  [those frame counts], "mean_cm": over every available (frame, node) of the modality}}; None for a model
+  with one observer (its per-frame Gaussian is the whole prediction). obs_mean (F, K, 2), obs_mask (F, K),
+  target (F, 2); the error is the Euclidean (x, z) distance of the observer's global mean."""
+  obs_mean, obs_mask = np.asarray(obs_mean, np.float64), np.asarray(obs_mask, bool)
+  f, k = obs_mask.shape
+  m = len(modalities)
+  if k <= 1:
+    return None
+  if k % m:
+    raise ValueError(f"observers: {k} observers is not nodes x {m} modalities")
+  err = np.linalg.norm(obs_mean - np.asarray(target, np.float64)[:, None, :], axis=-1).reshape(f, k // m, m)
+  avail = obs_mask.reshape(f, k // m, m)
+  out = {}
+  for j, modality in enumerate(modalities):
+    e, a = err[:, :, j], avail[:, :, j]
+    counts = a.sum(axis=0)
+    out[modality] = {"nodes": [float(e[a[:, n], n].mean()) if counts[n] else None for n in range(k // m)],
+                     "frames": [int(c) for c in counts],
+                     "mean_cm": float(e[a].mean()) if a.any() else None}
+  return out
 
 
 def aggregate(per_run: Sequence[dict]) -> dict:

@@ -316,6 +316,18 @@ def markdown(doc: dict) -> str:
     lines.append(f"| {name} | " + " | ".join(fmt(sub["estimators"][e]["view_average_cm"]) for e in ests) +
                  f" | {sub['frames_without_input']} |")
   lines.append("")
+  if doc.get("observers"):
+    nodes = len(next(iter(doc["observers"].values()))["nodes"])
+    lines.append("## Each observer alone")
+    lines.append("")
+    lines.append(f"Mean error (cm) of each (node, modality) observer's own estimate, over the frames where it is "
+                 f"available, {over_runs}: what the fusion combines.")
+    lines.append("")
+    lines.append("| modality | " + " | ".join(f"node {n}" for n in range(nodes)) + " | all nodes |")
+    lines.append("|---|" + "---|" * (nodes + 1))
+    for m, o in doc["observers"].items():
+      lines.append(f"| {m} | " + " | ".join(fmt(x) for x in o["nodes"]) + f" | {fmt(o['mean_cm'])} |")
+    lines.append("")
   lines.append("## Frames and available modalities per view")
   lines.append("")
   mods = doc["modalities"]
