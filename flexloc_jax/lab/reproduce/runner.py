@@ -227,14 +227,13 @@ def execute(run: Run, env: dict) -> dict:
 
 
 def prepare_data(size: str, data_root: Optional[str], env: dict, placement: str = DEFAULT_PLACEMENT,
-                 one_train_placement: bool = False) -> float:
+                 one_train_placement: bool = False) -> None:
   """Simulates (if absent) and caches the size's default dataset (or its one-train-placement variant) in a
-  child process; its wall seconds."""
+  child process (`run_all` times the preparation of all of them together)."""
   code = ("import sys; from flexloc_jax import config; from flexloc_jax.train import trainer; "
           "c = config.get_config('none', sys.argv[1]); c.data.root = sys.argv[2] or c.data.root; "
           "c.data.sim_placement = sys.argv[3]; c.data.sim_one_train_placement = sys.argv[4] == '1'; "
           "trainer.open_splits(c, trainer.resolve_data_root(c))")
-  t0 = time.time()
   proc = subprocess.run([sys.executable, "-c", code, size, data_root or "", placement,
                          "1" if one_train_placement else "0"], cwd=ROOT, env=env,
                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -242,7 +241,6 @@ def prepare_data(size: str, data_root: Optional[str], env: dict, placement: str 
     tail = [line for line in proc.stdout.splitlines() if line.strip()][-1:] or ["no output"]
     what = (data_root or f"the {size} default") + (" (one train placement)" if one_train_placement else "")
     raise RuntimeError(f"data preparation of {what} failed: {tail[0]}")
-  return time.time() - t0
 
 
 def _fmt_s(seconds: float) -> str:
@@ -272,7 +270,7 @@ def run_all(runs: Sequence[Run], out: str, jobs: int = 1, size: str = "cpu", dat
   # them at a time: one child's serial parts (view sampling, cache building) overlap the other's simulation.
   with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(jobs, len(datasets)))) as pool:
     futures = [pool.submit(prepare_data, size, root, env, placement, one) for root, one in datasets]
-    errors = [str(f.exception()) for f in futures if f.exception() is not None]
+    errors = [str(e) for e in (f.exception() for f in futures) if e is not None]
   if errors:
     raise RuntimeError("; ".join(errors))
   data_wall = time.time() - t_data
